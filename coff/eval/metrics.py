@@ -1,0 +1,275 @@
+"""Matching detections to ground truth, and precision / recall / AP over a split (pure numpy).
+
+Definitions (all boxes in the receiver's frame; the caller filters ground truth first, e.g.
+with :func:`gt_filter`):
+
+* **Matching** (:func:`match_frame`), per frame, greedy by score: detections are visited by
+  descending score (equal scores keep their original order: stable sort); each one takes the
+  still-unmatched GT box with the highest IoU >= ``iou_threshold`` (equal IoUs: the lowest GT
+  index).  Each GT is matched at most once.  Note: this differs slightly from PASCAL VOC, where a
+  detection whose best GT is already taken becomes a false positive even if another GT overlaps it.
+* **Score threshold** is inclusive (``score >= threshold``).  Because matching visits higher
+  scores first, matching once over all detections and then keeping those above a threshold
+  gives exactly the matches that matching only the kept detections would give, so one matching
+  pass serves every threshold.
+* **precision** = TP / (TP + FP) and **recall** = TP / GT at the score threshold.
+* **AP**: all-point interpolated (VOC 2010+) area under the precision/recall curve, with the
+  detections of the WHOLE split sorted by score together (never per frame: per-frame sorting is
+  the known OpenCOOD pitfall that inflates AP).  Detections with equal scores form one
+  threshold: the curve gets one point after the whole tie group, so AP does not depend on the
+  order of tied detections.
+* **Distance bins** (``[lo, hi)`` metres of BEV distance from the receiver origin): matching is
+  done once over all boxes, then counted per bin.  A GT belongs to the bin of its centre; a
+  detection to the bin of its own centre (KITTI-style range evaluation).  In a bin, TP and FP
+  count the bin's detections, GT counts the bin's GT boxes and recall = (bin GT matched by a
+  detection above the threshold) / GT; this equals TP / GT except for the rare match that
+  straddles a bin edge, and keeps recall <= 1.  Every bin's value is reported as ``gt_matched``.
+* **Empty cases**: no GT -> recall and AP are NaN (precision stays defined if there are
+  detections: all are FP); no detections -> precision NaN, recall 0 and AP 0 (NaN if no GT either).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Mapping, Sequence
+
+import numpy as np
+
+from coff.data.types import Detections
+from coff.geometry.boxes import check_boxes
+from coff.geometry.grid import BEVGrid
+from coff.geometry.iou import bev_iou, iou_3d
+
+IouKind = Literal["bev", "3d"]
+DistanceRange = tuple[float, float]
+DEFAULT_BINS: dict[str, DistanceRange] = {"near": (0.0, 20.0), "far": (20.0, math.inf)}
+ALL_RANGE: DistanceRange = (0.0, math.inf)
+
+
+@dataclass
+class FrameEval:
+    """One frame to evaluate: detections and (already filtered) GT, all in the receiver frame."""
+
+    pred_boxes: np.ndarray  # (N, 7)
+    pred_scores: np.ndarray  # (N,)
+    gt_boxes: np.ndarray  # (M, 7)
+
+    def __post_init__(self):
+        self.pred_boxes = check_boxes(np.asarray(self.pred_boxes, dtype=np.float64).reshape(-1, 7))
+        self.pred_scores = np.asarray(self.pred_scores, dtype=np.float64).reshape(-1)
+        self.gt_boxes = check_boxes(np.asarray(self.gt_boxes, dtype=np.float64).reshape(-1, 7))
+        if len(self.pred_scores) != len(self.pred_boxes):
+            raise ValueError(f"FrameEval: {len(self.pred_scores)} scores for {len(self.pred_boxes)} boxes")
+
+    @classmethod
+    def from_detections(cls, detections: Detections, gt_boxes: np.ndarray) -> "FrameEval":
+        """Build from a :class:`coff.data.types.Detections` and the frame's filtered GT boxes."""
+        return cls(detections.boxes, detections.scores, gt_boxes)
+
+
+@dataclass
+class FrameMatch:
+    """Result of :func:`match_frame`, indexed like the inputs (not like the score order)."""
+
+    is_tp: np.ndarray  # (N,) bool
+    pred_gt: np.ndarray  # (N,) int64 index of the GT a detection matched, -1 if none
+    pred_iou: np.ndarray  # (N,) IoU with the matched GT, 0 for false positives
+    gt_matched: np.ndarray  # (M,) bool
+    gt_pred: np.ndarray  # (M,) int64 index of the detection that matched a GT, -1 if none
+
+
+def _iou_fn(iou: str):
+    if iou == "bev":
+        return bev_iou
+    if iou == "3d":
+        return iou_3d
+    raise ValueError(f"iou must be 'bev' or '3d', got {iou!r}")
+
+
+def match_frame(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.ndarray,
+                iou_threshold: float = 0.5, iou: IouKind = "bev") -> FrameMatch:
+    """Greedy score-ordered matching of one frame's detections to its GT (see module docstring)."""
+    frame = FrameEval(pred_boxes, pred_scores, gt_boxes)
+    n, m = len(frame.pred_scores), len(frame.gt_boxes)
+    result = FrameMatch(np.zeros(n, bool), np.full(n, -1, np.int64), np.zeros(n),
+                        np.zeros(m, bool), np.full(m, -1, np.int64))
+    if n == 0 or m == 0:
+        return result
+    ious = _iou_fn(iou)(frame.pred_boxes, frame.gt_boxes)  # (N, M)
+    for det in np.argsort(-frame.pred_scores, kind="stable"):
+        candidates = np.where(result.gt_matched, -1.0, ious[det])
+        gt = int(np.argmax(candidates))  # first maximum: lowest GT index on equal IoU
+        if candidates[gt] >= iou_threshold:
+            result.is_tp[det], result.pred_gt[det], result.pred_iou[det] = True, gt, ious[det, gt]
+            result.gt_matched[gt], result.gt_pred[gt] = True, det
+    return result
+
+
+@dataclass
+class SplitMatches:
+    """Every detection and GT box of a split after per-frame matching, flattened across frames."""
+
+    det_score: np.ndarray  # (D,)
+    det_tp: np.ndarray  # (D,) bool
+    det_dist: np.ndarray  # (D,) BEV distance of the detection's centre from the receiver
+    det_frame: np.ndarray  # (D,) int64 frame index
+    gt_dist: np.ndarray  # (G,)
+    gt_frame: np.ndarray  # (G,) int64
+    gt_match_score: np.ndarray  # (G,) score of the detection that matched it, -inf if none
+    n_frames: int
+    iou_threshold: float
+    iou: str
+
+
+def _bev_distance(boxes: np.ndarray) -> np.ndarray:
+    return np.hypot(boxes[:, 0], boxes[:, 1])
+
+
+def match_split(frames: Sequence[FrameEval], iou_threshold: float = 0.5, iou: IouKind = "bev") -> SplitMatches:
+    """Match every frame once; the result feeds :func:`evaluate`, :func:`pr_curve` and friends."""
+    columns: dict[str, list[np.ndarray]] = {k: [np.zeros(0)] for k in
+                                            ("score", "tp", "det_dist", "det_frame", "gt_dist", "gt_frame", "gt_score")}
+    for index, frame in enumerate(frames):
+        match = match_frame(frame.pred_boxes, frame.pred_scores, frame.gt_boxes, iou_threshold, iou)
+        match_score = np.full(len(frame.gt_boxes), -np.inf)
+        match_score[match.gt_matched] = frame.pred_scores[match.gt_pred[match.gt_matched]]
+        for key, value in (("score", frame.pred_scores), ("tp", match.is_tp),
+                           ("det_dist", _bev_distance(frame.pred_boxes)),
+                           ("det_frame", np.full(len(frame.pred_scores), index)),
+                           ("gt_dist", _bev_distance(frame.gt_boxes)),
+                           ("gt_frame", np.full(len(frame.gt_boxes), index)), ("gt_score", match_score)):
+            columns[key].append(value)
+    col = {k: np.concatenate(v) for k, v in columns.items()}
+    return SplitMatches(col["score"].astype(np.float64), col["tp"].astype(bool), col["det_dist"],
+                        col["det_frame"].astype(np.int64), col["gt_dist"], col["gt_frame"].astype(np.int64),
+                        col["gt_score"], len(frames), float(iou_threshold), iou)
+
+
+def _as_matches(frames: Sequence[FrameEval] | SplitMatches, iou_threshold: float, iou: str) -> SplitMatches:
+    """Accept pre-computed matches (checked for the same settings) or frames to match now."""
+    if isinstance(frames, SplitMatches):
+        if frames.iou_threshold != iou_threshold or frames.iou != iou:
+            raise ValueError(f"matches were made at IoU {frames.iou_threshold} ({frames.iou}), "
+                             f"asked for {iou_threshold} ({iou})")
+        return frames
+    return match_split(frames, iou_threshold, iou)
+
+
+def _in_range(dist: np.ndarray, distance_range: DistanceRange) -> np.ndarray:
+    lo, hi = distance_range
+    return (dist >= lo) & (dist < hi)
+
+
+def _ratio(num: float, den: float) -> float:
+    return float(num) / float(den) if den > 0 else math.nan
+
+
+def _voc_ap(precision: np.ndarray, recall: np.ndarray) -> float:
+    """All-point interpolated AP from curve points ordered by increasing recall."""
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]  # precision envelope: max to the right
+    steps = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[steps + 1] - mrec[steps]) * mpre[steps + 1]))
+
+
+def _curve(matches: SplitMatches, distance_range: DistanceRange) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(precision, recall, thresholds, n_gt) at every distinct score of the range's detections."""
+    in_bin = _in_range(matches.det_dist, distance_range)
+    scores, tp = matches.det_score[in_bin], matches.det_tp[in_bin]
+    gt_scores = matches.gt_match_score[_in_range(matches.gt_dist, distance_range)]
+    order = np.argsort(-scores, kind="stable")
+    scores, tp = scores[order], tp[order]
+    # one curve point per tie group: the last detection of each run of equal scores
+    group_end = np.r_[np.nonzero(np.diff(scores))[0], len(scores) - 1] if len(scores) else np.zeros(0, np.int64)
+    thresholds = scores[group_end]
+    tp_cum = np.cumsum(tp)[group_end]
+    precision = tp_cum / (group_end + 1)
+    # recall counts the range's GT matched at score >= threshold (see module docstring)
+    matched_sorted = np.sort(gt_scores[np.isfinite(gt_scores)])
+    gt_hit = len(matched_sorted) - np.searchsorted(matched_sorted, thresholds, side="left")
+    recall = gt_hit / len(gt_scores) if len(gt_scores) else np.full(len(thresholds), np.nan)
+    return precision.astype(np.float64), recall.astype(np.float64), thresholds, len(gt_scores)
+
+
+def _range_metrics(matches: SplitMatches, score_threshold: float, distance_range: DistanceRange) -> dict:
+    """precision / recall / AP / counts of one distance range at one score threshold."""
+    dets = _in_range(matches.det_dist, distance_range) & (matches.det_score >= score_threshold)
+    gts = _in_range(matches.gt_dist, distance_range)
+    tp = int(np.sum(matches.det_tp & dets))
+    fp = int(np.sum(dets)) - tp
+    gt = int(np.sum(gts))
+    gt_matched = int(np.sum(gts & (matches.gt_match_score >= score_threshold)))
+    precision, recall, _, _ = _curve(matches, distance_range)
+    if gt == 0:
+        ap = math.nan
+    elif len(precision) == 0:
+        ap = 0.0
+    else:
+        ap = _voc_ap(precision, recall)
+    return {"precision": _ratio(tp, tp + fp), "recall": _ratio(gt_matched, gt), "ap": ap,
+            "tp": tp, "fp": fp, "gt": gt, "gt_matched": gt_matched}
+
+
+def _named_bins(bins: Mapping[str, DistanceRange] | Sequence[DistanceRange]) -> dict[str, DistanceRange]:
+    """A {name: (lo, hi)} mapping, or (lo, hi) pairs named like '0-20' / '20-inf'."""
+    if isinstance(bins, Mapping):
+        return {str(k): (float(v[0]), float(v[1])) for k, v in bins.items()}
+    return {f"{lo:g}-{hi:g}": (float(lo), float(hi)) for lo, hi in bins}
+
+
+def evaluate(frames: Sequence[FrameEval] | SplitMatches, iou_threshold: float = 0.5, score_threshold: float = 0.5,
+             bins: Mapping[str, DistanceRange] | Sequence[DistanceRange] = DEFAULT_BINS,
+             iou: IouKind = "bev") -> dict[str, dict]:
+    """{"all" and each bin name: {precision, recall, ap, tp, fp, gt, gt_matched}} over a split."""
+    matches = _as_matches(frames, iou_threshold, iou)
+    out = {"all": _range_metrics(matches, score_threshold, ALL_RANGE)}
+    for name, distance_range in _named_bins(bins).items():
+        out[name] = _range_metrics(matches, score_threshold, distance_range)
+    return out
+
+
+def pr_curve(frames: Sequence[FrameEval] | SplitMatches, iou_threshold: float = 0.5, iou: IouKind = "bev",
+             distance_range: DistanceRange = ALL_RANGE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(precision, recall, thresholds) at every distinct detection score, thresholds descending."""
+    precision, recall, thresholds, _ = _curve(_as_matches(frames, iou_threshold, iou), distance_range)
+    return precision, recall, thresholds
+
+
+def per_frame_recall(frames: Sequence[FrameEval] | SplitMatches, iou_threshold: float = 0.5,
+                     score_threshold: float = 0.5, iou: IouKind = "bev",
+                     distance_range: DistanceRange = ALL_RANGE) -> np.ndarray:
+    """(F,) recall of each frame in a distance range (NaN for frames without GT there)."""
+    matches = _as_matches(frames, iou_threshold, iou)
+    gts = _in_range(matches.gt_dist, distance_range)
+    gt_count = np.bincount(matches.gt_frame[gts], minlength=matches.n_frames)
+    hit = gts & (matches.gt_match_score >= score_threshold)
+    hit_count = np.bincount(matches.gt_frame[hit], minlength=matches.n_frames)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(gt_count > 0, hit_count / np.maximum(gt_count, 1), np.nan)
+
+
+def by_distance(frames: Sequence[FrameEval] | SplitMatches, edges: Sequence[float] = (0, 10, 20, 30, 40, 50, 60, 70, 80),
+                iou_threshold: float = 0.5, score_threshold: float = 0.5, iou: IouKind = "bev") -> dict[str, np.ndarray]:
+    """Metrics per distance bin ``[edges[k], edges[k+1])``: arrays keyed like :func:`evaluate`'s."""
+    matches = _as_matches(frames, iou_threshold, iou)
+    edges = np.asarray(edges, dtype=np.float64)
+    if edges.ndim != 1 or len(edges) < 2 or np.any(np.diff(edges) <= 0):
+        raise ValueError(f"by_distance: edges must be increasing with at least 2 values, got {edges}")
+    rows = [_range_metrics(matches, score_threshold, (lo, hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+    out = {key: np.array([row[key] for row in rows]) for key in rows[0]}
+    out["edges"] = edges
+    out["centres"] = 0.5 * (edges[:-1] + edges[1:])
+    return out
+
+
+def gt_filter(gt_boxes: np.ndarray, points_any_agent: np.ndarray, grid: BEVGrid, min_points: int = 1) -> np.ndarray:
+    """(M,) mask of GT boxes inside the receiver's BEV range with >= ``min_points`` points in any agent.
+
+    ``min_points=0`` keeps every in-range car (visible or not).
+    """
+    gt_boxes = check_boxes(np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7))
+    points_any_agent = np.asarray(points_any_agent).reshape(-1)
+    if len(points_any_agent) != len(gt_boxes):
+        raise ValueError(f"gt_filter: {len(points_any_agent)} point counts for {len(gt_boxes)} boxes")
+    return grid.contains(gt_boxes[:, :2]) & (points_any_agent >= min_points)

@@ -1,0 +1,182 @@
+"""Hand-computed matching, precision / recall / AP cases for coff.eval.metrics."""
+import math
+
+import numpy as np
+import pytest
+
+from coff.geometry.grid import BEVGrid
+from coff.eval.metrics import (
+    FrameEval, by_distance, evaluate, gt_filter, match_frame, match_split, per_frame_recall, pr_curve,
+)
+
+
+def car(x, y=0.0, z=0.0, yaw=0.0):
+    """A 4 x 2 x 1.5 box; two such boxes offset by d along x have BEV IoU 2(4-d) / (16 - 2(4-d))."""
+    return [x, y, z, 4.0, 2.0, 1.5, yaw]
+
+
+def boxes(*rows):
+    return np.array(rows, dtype=np.float64).reshape(-1, 7)
+
+
+def frame(dets, scores, gts):
+    return FrameEval(boxes(*dets), np.array(scores, dtype=np.float64), boxes(*gts))
+
+
+def test_perfect_detector():
+    frames = [frame([car(5), car(15, 3)], [0.9, 0.8], [car(5), car(15, 3)]),
+              frame([car(30, -4)], [0.6], [car(30, -4)])]
+    res = evaluate(frames)
+    assert res["all"] == {"precision": 1.0, "recall": 1.0, "ap": 1.0, "tp": 3, "fp": 0, "gt": 3, "gt_matched": 3}
+    assert res["near"]["tp"] == 2 and res["far"]["tp"] == 1 and res["far"]["ap"] == 1.0
+
+
+def test_three_detections_two_gt_hand_ap():
+    # sorted: 0.9 FP, 0.8 TP, 0.7 TP -> P = 0, 1/2, 2/3 at R = 0, 1/2, 1 -> AP = 1/2*2/3 + 1/2*2/3
+    frames = [frame([car(50, 30), car(10), car(20, 5)], [0.9, 0.8, 0.7], [car(10), car(20, 5)])]
+    res = evaluate(frames, score_threshold=0.5)["all"]
+    assert res["ap"] == pytest.approx(2 / 3)
+    assert (res["tp"], res["fp"], res["gt"]) == (2, 1, 2)
+    assert res["precision"] == pytest.approx(2 / 3) and res["recall"] == 1.0
+    at_075 = evaluate(frames, score_threshold=0.75)["all"]
+    assert (at_075["tp"], at_075["fp"], at_075["precision"], at_075["recall"]) == (1, 1, 0.5, 0.5)
+    precision, recall, thresholds = pr_curve(frames)
+    np.testing.assert_allclose(precision, [0.0, 0.5, 2 / 3])
+    np.testing.assert_allclose(recall, [0.0, 0.5, 1.0])
+    np.testing.assert_allclose(thresholds, [0.9, 0.8, 0.7])
+
+
+def test_ap_sorts_across_the_split_not_per_frame():
+    # frame A: 0.9 TP, 0.3 FP; frame B: 0.6 FP, 0.5 TP; 2 GT in all.
+    # global order 0.9 T, 0.6 F, 0.5 T, 0.3 F: (P, R) = (1, .5) (.5, .5) (2/3, 1) (.5, 1) -> AP = .5 + .5 * 2/3
+    # per-frame order 0.9 T, 0.3 F, 0.6 F, 0.5 T would give (1, .5) ... (.5, 1) -> AP = .75
+    frames = [frame([car(10), car(40, 20)], [0.9, 0.3], [car(10)]),
+              frame([car(40, -20), car(12, 4)], [0.6, 0.5], [car(12, 4)])]
+    ap = evaluate(frames)["all"]["ap"]
+    assert ap == pytest.approx(5 / 6)
+    assert ap != pytest.approx(0.75)
+
+
+def test_score_ties_match_by_index_and_form_one_threshold():
+    # equal scores: the lower original index is visited first and takes the GT
+    m = match_frame(boxes(car(10.5), car(10.1)), np.array([0.8, 0.8]), boxes(car(10)))
+    np.testing.assert_array_equal(m.is_tp, [True, False])
+    np.testing.assert_array_equal(m.gt_pred, [0])
+    # a TP and an FP with the same score: one curve point (P=1/2, R=1) whatever their order
+    for order in ([0, 1], [1, 0]):
+        dets = [car(10), car(60, 30)]
+        f = frame([dets[i] for i in order], [0.8, 0.8], [car(10)])
+        res = evaluate([f])["all"]
+        assert res["ap"] == pytest.approx(0.5)
+        precision, recall, thresholds = pr_curve([f])
+        np.testing.assert_allclose([precision[0], recall[0], thresholds[0]], [0.5, 1.0, 0.8])
+        assert len(thresholds) == 1
+
+
+def test_no_detections():
+    res = evaluate([frame([], [], [car(10), car(30)])])
+    for key in ("all", "near", "far"):
+        assert math.isnan(res[key]["precision"])
+        assert res[key]["recall"] == 0.0 and res[key]["ap"] == 0.0 and res[key]["tp"] == 0
+    assert res["all"]["gt"] == 2
+
+
+def test_no_ground_truth():
+    res = evaluate([frame([car(10), car(30)], [0.9, 0.7], [])])["all"]
+    assert math.isnan(res["recall"]) and math.isnan(res["ap"])
+    assert res["precision"] == 0.0 and res["fp"] == 2
+    nothing = evaluate([frame([], [], [])])["all"]
+    assert all(math.isnan(nothing[k]) for k in ("precision", "recall", "ap"))
+
+
+def test_one_detection_overlapping_two_gt():
+    gts = boxes(car(11.0), car(9.5))  # IoU with a det at 10: GT0 0.6, GT1 7/9
+    single = match_frame(boxes(car(10)), np.array([0.9]), gts)
+    np.testing.assert_array_equal(single.pred_gt, [1])  # the higher IoU wins
+    np.testing.assert_array_equal(single.gt_matched, [False, True])
+    assert single.pred_iou[0] == pytest.approx(7 / 9)
+    assert evaluate([FrameEval(boxes(car(10)), [0.9], gts)])["all"]["recall"] == 0.5
+    # a second detection whose best GT (GT1, IoU .702) is taken falls back to GT0 (IoU .667)
+    both = match_frame(boxes(car(10), car(10.2)), np.array([0.9, 0.8]), gts)
+    np.testing.assert_array_equal(both.is_tp, [True, True])
+    np.testing.assert_array_equal(both.pred_gt, [1, 0])
+    # but below the IoU threshold it is a false positive
+    low = match_frame(boxes(car(10), car(9.6)), np.array([0.9, 0.8]), gts)  # GT0 IoU 0.48
+    np.testing.assert_array_equal(low.is_tp, [True, False])
+    np.testing.assert_array_equal(low.pred_gt, [1, -1])
+
+
+def test_near_far_counts():
+    frames = [frame([car(10), car(25), car(50)], [0.9, 0.8, 0.7], [car(10), car(25), car(30)])]
+    res = evaluate(frames)
+    assert (res["near"]["tp"], res["near"]["fp"], res["near"]["gt"]) == (1, 0, 1)
+    assert (res["far"]["tp"], res["far"]["fp"], res["far"]["gt"]) == (1, 1, 2)
+    assert res["far"]["precision"] == 0.5 and res["far"]["recall"] == 0.5
+    assert (res["all"]["tp"], res["all"]["fp"], res["all"]["gt"]) == (2, 1, 3)
+    custom = evaluate(frames, bins=((0, 27), (27, 100)))
+    assert set(custom) == {"all", "0-27", "27-100"}
+    assert (custom["0-27"]["tp"], custom["27-100"]["fp"], custom["27-100"]["gt"]) == (2, 1, 1)
+
+
+def test_match_straddling_the_bin_edge():
+    # GT at 19.8 m (near) matched by a detection at 20.2 m (far), IoU 0.82
+    res = evaluate([frame([car(20.2)], [0.9], [car(19.8)])])
+    assert (res["near"]["gt"], res["near"]["gt_matched"], res["near"]["tp"]) == (1, 1, 0)
+    assert res["near"]["recall"] == 1.0 and math.isnan(res["near"]["precision"])
+    assert (res["far"]["tp"], res["far"]["gt"], res["far"]["precision"]) == (1, 0, 1.0)
+    assert math.isnan(res["far"]["recall"])
+
+
+def test_iou_threshold_and_3d_iou():
+    f = frame([car(10.0, z=0.0)], [0.9], [car(11.0, z=0.0)])  # BEV IoU 0.6
+    assert evaluate([f], iou_threshold=0.5)["all"]["tp"] == 1
+    assert evaluate([f], iou_threshold=0.7)["all"]["tp"] == 0
+    lifted = frame([car(10.0, z=0.75)], [0.9], [car(10.0, z=0.0)])  # same footprint, half the height: 3D IoU 1/3
+    assert evaluate([lifted], iou="bev")["all"]["tp"] == 1
+    assert evaluate([lifted], iou="3d")["all"]["tp"] == 0
+    with pytest.raises(ValueError):
+        evaluate([lifted], iou="2d")
+
+
+def test_matches_reused_only_with_same_settings():
+    frames = [frame([car(10), car(25)], [0.9, 0.4], [car(10), car(25)])]
+    matches = match_split(frames, iou_threshold=0.5)
+    assert evaluate(matches, score_threshold=0.3) == evaluate(frames, score_threshold=0.3)
+    assert evaluate(matches, score_threshold=0.5)["all"]["recall"] == 0.5
+    with pytest.raises(ValueError):
+        evaluate(matches, iou_threshold=0.7)
+
+
+def test_per_frame_recall():
+    frames = [frame([car(10)], [0.9], [car(10), car(30)]),
+              frame([], [], []),
+              frame([car(5), car(30)], [0.9, 0.2], [car(5), car(30)])]
+    np.testing.assert_allclose(per_frame_recall(frames), [0.5, np.nan, 0.5])
+    np.testing.assert_allclose(per_frame_recall(frames, score_threshold=0.1), [0.5, np.nan, 1.0])
+    np.testing.assert_allclose(per_frame_recall(frames, distance_range=(20, math.inf)), [0.0, np.nan, 0.0])
+
+
+def test_by_distance_bins_add_up():
+    frames = [frame([car(5), car(15), car(33), car(45, 10)], [0.9, 0.8, 0.7, 0.6],
+                    [car(5), car(15.5), car(34), car(70)])]
+    curve = by_distance(frames, edges=(0, 10, 20, 40, 80))
+    np.testing.assert_array_equal(curve["gt"], [1, 1, 1, 1])
+    np.testing.assert_array_equal(curve["tp"], [1, 1, 1, 0])
+    np.testing.assert_array_equal(curve["fp"], [0, 0, 0, 1])
+    np.testing.assert_allclose(curve["recall"], [1, 1, 1, 0])
+    np.testing.assert_allclose(curve["centres"], [5, 15, 30, 60])
+    total = evaluate(frames)["all"]
+    assert curve["tp"].sum() == total["tp"] and curve["gt"].sum() == total["gt"]
+    with pytest.raises(ValueError):
+        by_distance(frames, edges=(10, 5))
+
+
+def test_gt_filter():
+    grid = BEVGrid(x_range=(-40.0, 40.0), y_range=(-40.0, 40.0), cell=0.4, stride=2)
+    gt = boxes(car(10), car(39.9, -39.9), car(45), car(-20, 5), car(0, 40.0))
+    points = np.array([5, 1, 30, 0, 9])
+    np.testing.assert_array_equal(gt_filter(gt, points, grid), [True, True, False, False, False])
+    np.testing.assert_array_equal(gt_filter(gt, points, grid, min_points=2), [True, False, False, False, False])
+    np.testing.assert_array_equal(gt_filter(gt, points, grid, min_points=0), [True, True, False, True, False])
+    with pytest.raises(ValueError):
+        gt_filter(gt, points[:3], grid)
