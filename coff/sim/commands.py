@@ -1,0 +1,59 @@
+"""``coff simulate``: write simulated cooperative scenarios in the OPV2V layout."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from tqdm import tqdm
+
+from coff.sim.lidar import BUILTIN_LIDARS
+from coff.sim.scenes import SCENARIOS
+from coff.sim.simulate import SPLITS, SimConfig, scenario_configs, simulate_scenario
+
+
+def add_commands(subparsers) -> None:
+    """Add the ``simulate`` sub-command."""
+    # Flags default to None so that a --config file's values stand unless a flag is given.
+    p = subparsers.add_parser("simulate", help="simulate cooperative LiDAR scenarios (OPV2V layout)")
+    p.add_argument("--scenario", choices=(*SCENARIOS, "mix"),
+                   help="layout; 'mix' rotates multilane, intersection, parking (default: the --config "
+                        "file's scenario, else mix)")
+    p.add_argument("--lidar", help=f"one of {BUILTIN_LIDARS} or a LiDAR YAML path (default: vlp16)")
+    p.add_argument("--senders", type=int, dest="n_senders", help="senders per scenario (default: 2)")
+    p.add_argument("--scenarios", type=int, default=1, help="number of scenarios K (default: 1)")
+    p.add_argument("--frames", type=int, dest="n_frames", help="frames per scenario at 10 Hz (default: 5)")
+    p.add_argument("--split", choices=SPLITS, help="dataset split (default: train)")
+    p.add_argument("--seed", type=int, help="random seed (default: 0)")
+    p.add_argument("--min-distance", type=float, help="closest sender to the receiver, m (default: 10)")
+    p.add_argument("--max-distance", type=float, help="farthest sender from the receiver, m (default: 60)")
+    p.add_argument("--config", type=Path, help="SimConfig YAML; flags that are given override its fields")
+    p.add_argument("--out", type=Path, required=True, help="dataset root (ROOT/<split>/<scenario>/...)")
+    p.set_defaults(func=run_simulate)
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    """Simulate ``--scenarios`` scenarios and write them with the data package's OPV2V writer."""
+    from coff.data.opv2v import write_frame, write_protocol  # lazily: the writer is another stage
+
+    if args.scenarios < 1:
+        raise ValueError("--scenarios must be at least 1")
+    fields = {k: getattr(args, k) for k in ("lidar", "n_senders", "n_frames", "split", "seed")
+              if getattr(args, k) is not None}
+    if args.scenario not in (None, "mix"):
+        fields["scenario"] = args.scenario
+    base = SimConfig.from_yaml(args.config, **fields) if args.config else SimConfig(**fields)
+    lo, hi = base.sender_distance
+    if args.min_distance is not None or args.max_distance is not None:
+        base = dataclasses.replace(base, sender_distance=(args.min_distance if args.min_distance is not None else lo,
+                                                          args.max_distance if args.max_distance is not None else hi))
+    kind = args.scenario or (base.scenario if args.config else "mix")
+    configs = scenario_configs(base, kind, args.scenarios)
+    with tqdm(total=sum(c.n_frames for c in configs), desc="simulate", unit="frame") as bar:
+        for cfg in configs:
+            write_protocol(args.out, cfg.split, cfg.name, cfg.settings())
+            for frame in simulate_scenario(cfg):
+                write_frame(args.out, cfg.split, frame)
+                bar.update(1)
+    print(f"wrote {len(configs)} scenario(s), {bar.n} frames, to {args.out / base.split}")
+    return 0

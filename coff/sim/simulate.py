@@ -1,0 +1,165 @@
+"""Turn a scene layout into a sequence of cooperative frames: one LiDAR sweep per agent at 10 Hz.
+
+Ground truth of a frame = every vehicle except the receiver (so the senders are GT objects too,
+as OPV2V lists the other CAVs in ``vehicles``), boxes in the world frame, with the number of
+points each agent got on each object in ``GroundTruth.visibility``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import yaml
+
+from coff.data.errors import DataError
+from coff.data.types import AgentObservation, CoopFrame, GroundTruth
+from coff.geometry.conventions import FRAME_RATE_HZ
+from coff.geometry.transforms import pose_to_matrix
+from coff.sim.lidar import LidarModel
+from coff.sim.raycast import RayGrid, Scan, cast_scan
+from coff.sim.scenes import SCENARIOS, LayoutParams, Scene, build_scene
+
+SPLITS = ("train", "validate", "test")
+SIM_VERSION = 1
+
+
+@dataclass
+class SimConfig:
+    """One simulated scenario: layout, LiDAR, agents, length, seed and noise overrides."""
+
+    scenario: str = "intersection"  # multilane | intersection | parking
+    lidar: str = "vlp16"  # built-in model name or a YAML path
+    n_senders: int = 2
+    n_frames: int = 5
+    sender_distance: tuple[float, float] = (10.0, 60.0)  # metres from the receiver at the first frame
+    seed: int = 0
+    index: int = 0  # scenario number within a run (k)
+    split: str = "train"  # part of the random stream, so train and test never share scenes
+    first_timestamp: int = 68
+    timestamp_step: int = 2  # OPV2V saves every other 20 Hz tick: 000068, 000070, ...
+    traffic_density: float = 1.0
+    mount_height: float | None = None  # None: the LiDAR model's
+    range_noise: float | None = None
+    dropout: float | None = None
+    intensity_noise: float | None = None
+    name: str = field(init=False)  # scenario folder name, e.g. intersection_7_000
+    lidar_model: LidarModel = field(init=False, repr=False)
+
+    def __post_init__(self):
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"SimConfig.scenario: {self.scenario!r} is not one of {SCENARIOS}")
+        if self.split not in SPLITS:
+            raise ValueError(f"SimConfig.split: {self.split!r} is not one of {SPLITS}")
+        if self.n_senders < 0 or self.n_frames < 1:
+            raise ValueError("SimConfig: need n_senders >= 0 and n_frames >= 1")
+        lo, hi = (float(v) for v in self.sender_distance)
+        if not 0 < lo <= hi:
+            raise ValueError(f"SimConfig.sender_distance: need 0 < min <= max, got {self.sender_distance}")
+        self.sender_distance = (lo, hi)
+        self.name = f"{self.scenario}_{self.seed}_{self.index:03d}"
+        overrides = {k: getattr(self, k) for k in ("mount_height", "range_noise", "dropout", "intensity_noise")
+                     if getattr(self, k) is not None}
+        model = LidarModel.load(self.lidar)
+        self.lidar_model = dataclasses.replace(model, **overrides) if overrides else model
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
+        d["sender_distance"] = list(self.sender_distance)
+        return d
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, **overrides) -> "SimConfig":
+        """Read a config YAML (keys = this class's fields); ``overrides`` win over the file."""
+        path = Path(path)
+        try:
+            raw = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError) as err:
+            raise DataError(path, None, f"cannot read simulator config: {err}") from err
+        if not isinstance(raw, dict):
+            raise DataError(path, None, "simulator config must be a mapping")
+        known = {f.name for f in dataclasses.fields(cls) if f.init}
+        for key in raw:
+            if key not in known:
+                raise DataError(path, key, f"unknown field (known: {sorted(known)})")
+        try:
+            return cls(**{**raw, **overrides})
+        except (TypeError, ValueError) as err:
+            raise DataError(path, None, str(err)) from err
+
+    def settings(self) -> dict:
+        """What data_protocol.yaml records about how the scenario was made."""
+        return {
+            "simulator": "coff.sim", "version": SIM_VERSION, "frame_rate_hz": FRAME_RATE_HZ,
+            "config": self.to_dict(), "lidar_model": self.lidar_model.to_dict(),
+            "ground_truth": "all vehicles except the receiver (senders included), world frame",
+        }
+
+    def timestamp(self, frame: int) -> str:
+        return f"{self.first_timestamp + self.timestamp_step * frame:06d}"
+
+    def rng(self, *stream: int) -> np.random.Generator:
+        """A generator for one stream of this scenario (0: layout; 1, frame, agent: sensor noise)."""
+        return np.random.default_rng([self.seed, SPLITS.index(self.split), self.index, *stream])
+
+
+def build_scenario(cfg: SimConfig) -> Scene:
+    """The layout of ``cfg``'s scenario (same seed, same scene)."""
+    params = LayoutParams(n_senders=cfg.n_senders, sender_distance=cfg.sender_distance,
+                          agent_max_height=min(1.65, cfg.lidar_model.mount_height - 0.2),
+                          traffic_density=cfg.traffic_density)
+    return build_scene(cfg.scenario, cfg.rng(0), params)
+
+
+def sensor_pose(x: float, y: float, yaw: float, mount_height: float) -> np.ndarray:
+    """4x4 sensor->world pose of a level roof LiDAR above ground point (x, y)."""
+    return pose_to_matrix([x, y, mount_height, 0.0, np.degrees(yaw), 0.0])
+
+
+def _points_per_object(owner: np.ndarray, ids: np.ndarray, lookup: np.ndarray) -> np.ndarray:
+    """(N,) number of returns whose owner is each of ``ids``."""
+    hit = owner[owner >= 0]
+    index = lookup[hit]
+    return np.bincount(index[index >= 0], minlength=len(ids)).astype(np.int64)
+
+
+def render_frame(cfg: SimConfig, scene: Scene, grid: RayGrid, frame: int) -> tuple[CoopFrame, list[Scan]]:
+    """One cooperative frame at ``frame`` / 10 Hz, plus each agent's labelled scan (for tests and stats)."""
+    t = frame / FRAME_RATE_HZ
+    geometry = scene.geometry_at(t)
+    receiver = scene.agents[0]
+    gt_vehicles = [v for v in scene.vehicles if v.vid != receiver.vid]
+    ids = np.array([v.vid for v in gt_vehicles], dtype=np.int64)
+    boxes = np.stack([v.world_box(t) for v in gt_vehicles]) if gt_vehicles else np.zeros((0, 7))
+    lookup = np.full(max(v.vid for v in scene.vehicles) + 1, -1, dtype=np.int64)
+    lookup[ids] = np.arange(len(ids))
+    agents, scans, visibility = [], [], {}
+    for k, agent in enumerate(scene.agents):
+        x, y, yaw, speed = agent.state(t)
+        pose = sensor_pose(x, y, yaw, grid.lidar.mount_height)
+        # The agent's own body is not in its scan, as a roof LiDAR does not see its own roof.
+        scan = cast_scan(grid, geometry, pose, cfg.rng(1, frame, k), exclude_owner=agent.vid)
+        scans.append(scan)
+        visibility[agent.vid] = _points_per_object(scan.owner, ids, lookup)
+        agents.append(AgentObservation(cav_id=agent.vid, pose=pose, points=scan.points, speed=speed * 3.6,
+                                       true_pose=pose.copy()))
+    gt = GroundTruth(boxes=boxes, ids=ids, visibility=visibility, kinds=[v.kind for v in gt_vehicles])
+    return CoopFrame(scenario=cfg.name, timestamp=cfg.timestamp(frame), agents=agents, gt=gt), scans
+
+
+def simulate_scenario(cfg: SimConfig) -> Iterator[CoopFrame]:
+    """Yield ``cfg.n_frames`` cooperative frames of one scenario; receiver = agents[0], smallest cav_id."""
+    scene = build_scenario(cfg)
+    grid = RayGrid(cfg.lidar_model)
+    for frame in range(cfg.n_frames):
+        yield render_frame(cfg, scene, grid, frame)[0]
+
+
+def scenario_configs(base: SimConfig, kind: str, count: int) -> list[SimConfig]:
+    """``count`` scenario configs from ``base``; ``kind`` 'mix' rotates multilane, intersection, parking."""
+    kinds = SCENARIOS if kind == "mix" else (kind,)
+    if kind != "mix" and kind not in SCENARIOS:
+        raise ValueError(f"unknown scenario {kind!r}; choose one of {SCENARIOS} or 'mix'")
+    return [dataclasses.replace(base, scenario=kinds[k % len(kinds)], index=k) for k in range(count)]
