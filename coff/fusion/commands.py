@@ -1,0 +1,56 @@
+"""``coff detect``: run one fusion method over a dataset split and write per-frame predictions."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tqdm import tqdm
+
+from coff.data.opv2v import OPV2VDataset
+from coff.fusion.config import FusionConfig
+from coff.fusion.pipeline import METHODS, CooperativeInference
+
+
+def add_commands(subparsers) -> None:
+    """Register ``coff detect``."""
+    p = subparsers.add_parser("detect", help="cooperative detection over a dataset split -> per-frame JSON",
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", required=True, type=Path, help="OPV2V-layout root folder")
+    p.add_argument("--split", default="test")
+    p.add_argument("--method", default="coff", choices=METHODS)
+    p.add_argument("--weights", default="default", help="shipped weights name, checkpoint dir or .safetensors")
+    p.add_argument("--scenario", default=None, help="only this scenario (default: all)")
+    p.add_argument("--out", required=True, type=Path, help="folder for <scenario>/<timestamp>.json")
+    p.add_argument("--fusion-config", type=Path, default=None, help="FusionConfig YAML (default constants)")
+    p.add_argument("--score-threshold", type=float, default=0.1)
+    p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    p.set_defaults(func=run_detect)
+
+
+def prediction_record(frame, detections, infos, method: str, model_id: str) -> dict:
+    """The JSON written per frame (documented in docs/fusion.md)."""
+    return {"frame": {"scenario": frame.scenario, "timestamp": frame.timestamp,
+                      "receiver": int(frame.receiver.cav_id)},
+            "method": method, "model_id": model_id, **detections.to_json(),
+            "fusion": [info.to_json() for info in infos]}
+
+
+def run_detect(args) -> int:
+    """Detect every frame of the split (or one scenario) and write one JSON per frame."""
+    cfg = FusionConfig.from_yaml(args.fusion_config) if args.fusion_config else FusionConfig()
+    dataset = OPV2VDataset(args.data, args.split)
+    scenarios = [args.scenario] if args.scenario else dataset.scenarios()
+    if args.scenario and args.scenario not in dataset.scenarios():
+        raise ValueError(f"scenario {args.scenario!r} not in {args.data}/{args.split}: {dataset.scenarios()}")
+    infer = CooperativeInference.from_weights(args.weights, cfg, args.device, args.score_threshold)
+    jobs = [(s, t) for s in scenarios for t in dataset.timestamps(s)]
+    for scenario, timestamp in tqdm(jobs, desc=f"detect {args.method}", unit="frame"):
+        frame = dataset.frame(scenario, timestamp)
+        detections, infos = infer.with_info(frame, args.method)
+        path = args.out / scenario / f"{timestamp}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(prediction_record(frame, detections, infos, args.method,
+                                                     infer.detector.model_id)))
+    print(f"wrote {len(jobs)} prediction files to {args.out}")
+    return 0

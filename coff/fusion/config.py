@@ -1,0 +1,71 @@
+"""FusionConfig: every constant of the fusion strategies, loadable from YAML."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import yaml
+
+from coff.data.errors import DataError
+
+S_MODES = ("per_channel", "mean_l2")
+
+
+@dataclass
+class FusionConfig:
+    """Constants of CoFF's X / Y rule, sender selection and box-level (late) fusion."""
+
+    # How S is measured (docs/fusion.md): "mean_l2" = the paper's text (mean over overlap cells of
+    # the L2 distance between the two feature vectors, one S); "per_channel" = the paper's equation
+    # (||F1_c - F2_c||_2 / A_o for each channel c, one S and one X per channel).
+    s_mode: str = "mean_l2"
+    t1: float = 0.15  # S threshold between the first and second branch of X
+    t2: float = 0.30  # S threshold above which X is constant
+    c1: float = 1.2  # X = S / (A_o/A) + c1 when S < t1
+    c2: float = 1.5  # X = S / (A_o/A) + c2 when t1 <= S < t2
+    x_max: float = 1.8  # X when S >= t2
+    y: float = 2.0  # Y, multiplies the whole fused map (coff_noenh uses 1)
+    max_senders: int = 3  # senders kept per frame, nearest first
+    comm_range_m: float | None = None  # drop senders farther than this from the receiver (None: keep)
+    nms_iou: float = 0.15  # rotated-NMS IoU for decoding and for late fusion
+    max_boxes: int = 100  # boxes kept per frame after NMS
+
+    def __post_init__(self):
+        if self.s_mode not in S_MODES:
+            raise ValueError(f"FusionConfig.s_mode must be one of {S_MODES}, got {self.s_mode!r}")
+        if not 0 <= self.t1 <= self.t2:
+            raise ValueError(f"FusionConfig: need 0 <= t1 <= t2, got t1={self.t1}, t2={self.t2}")
+        if self.max_senders < 0:
+            raise ValueError("FusionConfig.max_senders must be >= 0")
+        if not 0 <= self.nms_iou <= 1:
+            raise ValueError("FusionConfig.nms_iou must lie in [0, 1]")
+
+    @classmethod
+    def from_dict(cls, values: dict, source: str = "<dict>") -> "FusionConfig":
+        """Build from a mapping; unknown keys raise DataError naming the source and key."""
+        known = {f.name for f in fields(cls)}
+        for key in values:
+            if key not in known:
+                raise DataError(source, key, f"unknown FusionConfig key (known: {sorted(known)})")
+        try:
+            return cls(**values)
+        except (TypeError, ValueError) as err:
+            raise DataError(source, None, str(err)) from err
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "FusionConfig":
+        """Load from a YAML file holding the keys at top level or under ``fusion:``."""
+        with open(path) as fh:
+            data = yaml.safe_load(fh) or {}
+        if not isinstance(data, dict):
+            raise DataError(path, None, "expected a mapping of FusionConfig keys")
+        if "fusion" in data and isinstance(data["fusion"], dict):
+            data = data["fusion"]
+        return cls.from_dict(data, source=str(path))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def to_yaml(self, path: str | Path) -> None:
+        with open(path, "w") as fh:
+            yaml.safe_dump(self.to_dict(), fh, sort_keys=False)
