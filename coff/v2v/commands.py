@@ -1,0 +1,104 @@
+"""``coff keys gen`` and ``coff node sender|receiver``: thin wrappers over coff.v2v."""
+from __future__ import annotations
+
+import argparse
+import logging
+
+from coff.v2v.message import COMPRESSIONS, DEFAULT_COMPRESSION, DEFAULT_ENCODING, ENCODINGS
+from coff.v2v.transport import DEFAULT_ENDPOINT, DEFAULT_KEY_TEMPLATE
+
+
+def add_commands(subparsers) -> None:
+    """Register ``keys`` and ``node`` on the ``coff`` parser."""
+    keys = subparsers.add_parser("keys", help="ECDSA P-256 keys for V2V message signing")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
+    gen = keys_sub.add_parser("gen", help="write <id>.key private keys and trust/<id>.pem public keys")
+    gen.add_argument("--ids", type=int, nargs="+", required=True, help="vehicle (cav) ids")
+    gen.add_argument("--out", required=True, help="output directory")
+    gen.set_defaults(func=_keys_gen)
+
+    node = subparsers.add_parser("node", help="run one vehicle as a V2V process over Zenoh")
+    node_sub = node.add_subparsers(dest="node_command", required=True)
+    sender = node_sub.add_parser("sender", help="replay one agent's frames and publish its feature maps")
+    _common(sender, default_listen=[], default_connect=[DEFAULT_ENDPOINT])
+    sender.add_argument("--key", required=True, help="this vehicle's private key PEM (from coff keys gen)")
+    sender.add_argument("--rate", type=float, default=10.0, help="replay rate, Hz")
+    sender.add_argument("--encoding", choices=ENCODINGS, default=DEFAULT_ENCODING)
+    sender.add_argument("--compression", choices=COMPRESSIONS, default=DEFAULT_COMPRESSION)
+    sender.add_argument("--wait-subscriber", type=float, default=30.0,
+                        help="seconds to wait for a receiver before replaying")
+    sender.set_defaults(func=_sender)
+
+    receiver = node_sub.add_parser("receiver", help="fuse the sender maps that arrive in time and detect")
+    _common(receiver, default_listen=[DEFAULT_ENDPOINT], default_connect=[])
+    receiver.add_argument("--fusion", choices=("ego", "fcooper", "coff"), default="coff")
+    receiver.add_argument("--trust", required=True, help="trust store: directory of <sender_id>.pem")
+    receiver.add_argument("--out", required=True, help="writes predictions/<timestamp>.json and stats.jsonl")
+    receiver.add_argument("--budget-ms", type=float, default=100.0, help="latency budget to wait for senders")
+    receiver.add_argument("--window-ms", type=float, default=200.0, help="oldest accepted message age")
+    receiver.add_argument("--future-ms", type=float, default=40.0, help="accepted clock skew ahead of now")
+    receiver.add_argument("--range-m", type=float, default=70.0, help="plausible sender distance")
+    receiver.add_argument("--value-bound", type=float, default=None,
+                          help="max |feature| accepted (default: 4 x p99.99 of the own non-zero features)")
+    receiver.add_argument("--score-threshold", type=float, default=0.1)
+    receiver.add_argument("--wait-senders", type=int, default=0,
+                          help="lock-step start: wait until this many senders are alive")
+    receiver.set_defaults(func=_receiver)
+
+
+def _common(p: argparse.ArgumentParser, default_listen: list[str], default_connect: list[str]) -> None:
+    p.add_argument("--data", required=True, help="OPV2V-layout dataset root")
+    p.add_argument("--split", default="test")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--cav", type=int, required=True, help="this vehicle's cav id")
+    p.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--clock", choices=("wall", "frame"), default="wall",
+                   help="wall: time.time_ns(); frame: frame index x 100 ms (deterministic lock-step)")
+    p.add_argument("--listen", nargs="*", default=default_listen, help="Zenoh endpoints, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--connect", nargs="*", default=default_connect, help="Zenoh endpoints to connect to")
+    p.add_argument("--key-expr", default=DEFAULT_KEY_TEMPLATE, help="key template with {scenario} and {cav}")
+    p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
+    p.add_argument("--weights", default="default", help="detector weights name or checkpoint")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--log-level", default="INFO")
+
+
+def _keys_gen(args) -> int:
+    from coff.v2v.keys import generate_keys
+
+    paths = generate_keys(args.ids, args.out)
+    print(f"wrote {len(paths)} private keys to {args.out} and public keys to {args.out}/trust")
+    return 0
+
+
+def _logging(args) -> None:
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def _sender(args) -> int:
+    from coff.v2v.nodes import SenderConfig, run_sender
+
+    _logging(args)
+    run_sender(SenderConfig(
+        data=args.data, split=args.split, scenario=args.scenario, cav=args.cav, key=args.key, rate=args.rate,
+        encoding=args.encoding, compression=args.compression, listen=args.listen, connect=args.connect,
+        frames=args.frames, clock=args.clock, weights=args.weights, device=args.device,
+        key_template=args.key_expr, wait_subscriber_s=args.wait_subscriber, allow_remote=args.allow_remote))
+    return 0
+
+
+def _receiver(args) -> int:
+    from coff.v2v.checks import CheckConfig
+    from coff.v2v.nodes import ReceiverConfig, run_receiver
+
+    _logging(args)
+    checks = CheckConfig(window_ms=args.window_ms, future_ms=args.future_ms, max_range_m=args.range_m,
+                         value_bound=args.value_bound)
+    n = run_receiver(ReceiverConfig(
+        data=args.data, split=args.split, scenario=args.scenario, cav=args.cav, trust=args.trust, out=args.out,
+        fusion=args.fusion, budget_ms=args.budget_ms, listen=args.listen, connect=args.connect,
+        frames=args.frames, clock=args.clock, weights=args.weights, device=args.device,
+        score_threshold=args.score_threshold, key_template=args.key_expr, wait_senders=args.wait_senders,
+        checks=checks, allow_remote=args.allow_remote))
+    print(f"receiver processed {n} frames; stats in {args.out}/stats.jsonl")
+    return 0

@@ -1,0 +1,342 @@
+"""Vehicle processes: a sender replays one agent's frames and publishes signed feature maps; a
+receiver computes its own map, waits up to a latency budget for the frame's sender maps, fuses
+the ones that passed the checks and detects.  Each frame's accounting goes to ``stats.jsonl``.
+
+Clocks: ``wall`` stamps messages with ``time.time_ns()`` (one machine shares it);
+``frame`` stamps them with the frame's place in the replay (index x 100 ms), so the freshness
+check is deterministic however slow the CPU is (lock-step runs and tests).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from coff.data.opv2v import OPV2VDataset, read_agent
+from coff.data.types import AgentObservation
+from coff.fusion.config import FusionConfig
+from coff.fusion.pipeline import fuse_maps
+from coff.geometry.transforms import matrix_to_pose, pose_to_matrix, sender_to_receiver
+from coff.model.detector import load_detector
+from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
+from coff.v2v.keys import TrustStore, load_private_key
+from coff.v2v.message import (DEFAULT_COMPRESSION, DEFAULT_ENCODING, Rejected, encode_message,
+                              parse_envelope)
+from coff.v2v.transport import DEFAULT_KEY_TEMPLATE, Received, Transport, data_key
+
+log = logging.getLogger("coff.v2v.nodes")
+
+FRAME_PERIOD_NS = 100_000_000  # 10 Hz
+CLOCKS = ("wall", "frame")
+FUSIONS = ("ego", "fcooper", "coff")
+
+
+class Clock:
+    """Generation / reception time: wall time or the frame's place in the replay."""
+
+    def __init__(self, mode: str = "wall"):
+        if mode not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {mode!r}")
+        self.mode = mode
+
+    def now(self, frame_index: int) -> int:
+        return time.time_ns() if self.mode == "wall" else frame_index * FRAME_PERIOD_NS
+
+
+def _ms(seconds: float) -> float:
+    return round(seconds * 1e3, 3)
+
+
+def _read_own_agent(dataset: OPV2VDataset, scenario: str, cav: int, timestamp: str) -> AgentObservation:
+    base = dataset.split_dir / scenario / str(cav) / timestamp
+    return read_agent(base.with_suffix(".pcd"), base.with_suffix(".yaml"))[0]
+
+
+def _timestamps(dataset: OPV2VDataset, scenario: str, cav: int, frames: int | None) -> list[str]:
+    if cav not in dataset.cav_ids(scenario):
+        raise ValueError(f"cav {cav} is not in scenario {scenario!r} (cavs: {dataset.cav_ids(scenario)})")
+    stamps = dataset.timestamps(scenario)
+    return stamps if frames is None else stamps[:frames]
+
+
+@torch.no_grad()
+def _encode(detector, points: np.ndarray) -> torch.Tensor:
+    return detector.encode(torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)).to(detector.device))
+
+
+# --------------------------------------------------------------------------------------- sender
+
+@dataclass
+class SenderConfig:
+    """One vehicle replaying its frames onto the network."""
+
+    data: str
+    split: str
+    scenario: str
+    cav: int
+    key: str  # private key PEM
+    rate: float = 10.0
+    encoding: str = DEFAULT_ENCODING
+    compression: str = DEFAULT_COMPRESSION
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    frames: int | None = None
+    clock: str = "wall"
+    weights: str = "default"
+    device: str = "cpu"
+    key_template: str = DEFAULT_KEY_TEMPLATE
+    wait_subscriber_s: float = 30.0  # replay starts once a receiver listens (or after this)
+    linger_s: float = 1.0  # keep the session open so the last message is delivered
+    allow_remote: bool = False
+
+
+def run_sender(cfg: SenderConfig) -> int:
+    """Replay, encode, sign and publish one agent's frames at ``cfg.rate``; returns frames sent."""
+    detector = load_detector(cfg.weights, cfg.device)
+    dataset = OPV2VDataset(cfg.data, cfg.split)
+    stamps = _timestamps(dataset, cfg.scenario, cfg.cav, cfg.frames)
+    private_key = load_private_key(cfg.key)
+    clock = Clock(cfg.clock)
+    key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
+    with Transport(cfg.listen, cfg.connect, cfg.allow_remote) as transport:
+        publisher = transport.publisher(key)
+        transport.announce(key)
+        if not transport.wait_for_subscriber(publisher, cfg.wait_subscriber_s):
+            log.warning("no subscriber on %s after %.0f s; publishing anyway", key, cfg.wait_subscriber_s)
+        period = 1.0 / cfg.rate
+        start = time.monotonic()
+        for seq, stamp in enumerate(tqdm(stamps, desc=f"sender {cfg.cav}", unit="frame")):
+            agent = _read_own_agent(dataset, cfg.scenario, cfg.cav, stamp)
+            gen_ns = clock.now(seq)  # capture: the points are available now
+            t0 = time.perf_counter()
+            fmap = _encode(detector, agent.points)  # (C, H, W)
+            data = encode_message(fmap, sender=cfg.cav, seq=seq, gen_ns=gen_ns, scenario=cfg.scenario,
+                                  frame=stamp, pose=matrix_to_pose(agent.pose), grid=detector.cfg.grid,
+                                  model=detector.model_id, encoding=cfg.encoding, compression=cfg.compression,
+                                  private_key=private_key, encode_us=int((time.perf_counter() - t0) * 1e6))
+            publisher.put(data)
+            log.info("published frame %s seq %d: %d bytes", stamp, seq, len(data))
+            print(f"published {stamp} {len(data)}", flush=True)  # tests and scripts follow progress on stdout
+            behind = time.monotonic() - (start + (seq + 1) * period)
+            if behind < 0:
+                time.sleep(-behind)
+            elif behind > period:
+                log.warning("sender %d is %.0f ms behind its %g Hz schedule", cfg.cav, behind * 1e3, cfg.rate)
+        time.sleep(cfg.linger_s)
+    return len(stamps)
+
+
+# ------------------------------------------------------------------------------------- receiver
+
+@dataclass
+class ReceiverConfig:
+    """One vehicle fusing what arrives; checks and fusion constants nest as their own configs."""
+
+    data: str
+    split: str
+    scenario: str
+    cav: int
+    trust: str  # directory of <sender_id>.pem
+    out: str
+    fusion: str = "coff"
+    budget_ms: float = 100.0
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = field(default_factory=list)
+    frames: int | None = None
+    clock: str = "wall"
+    weights: str = "default"
+    device: str = "cpu"
+    score_threshold: float = 0.1
+    key_template: str = DEFAULT_KEY_TEMPLATE
+    wait_senders: int = 0  # lock-step start: wait until this many senders are alive
+    wait_senders_s: float = 60.0
+    calib_frames: int = 2  # own frames used to derive the value bound when checks.value_bound is None
+    checks: CheckConfig = field(default_factory=CheckConfig)
+    fusion_cfg: FusionConfig = field(default_factory=FusionConfig)
+    allow_remote: bool = False
+
+    def __post_init__(self):
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
+        Clock(self.clock)
+
+
+class FrameInbox:
+    """Sorts arriving messages by frame timestamp so each frame takes only its own maps."""
+
+    def __init__(self, transport: Transport, checker: MessageChecker, own_key: str):
+        self.transport, self.checker, self.own_key = transport, checker, own_key
+        self.pending: dict[str, list[Received]] = {}
+        self.done: set[str] = set()
+        self.late = 0
+
+    def _file(self, item: Received, receiver_pose: np.ndarray) -> None:
+        if item.key == self.own_key:
+            return
+        try:
+            frame = parse_envelope(item.data, self.checker.cfg.limits).header.frame
+        except Rejected:
+            self.checker.accept(item.data, 0, receiver_pose)  # counted and logged under its reason
+            return
+        if frame in self.done:
+            self.late += 1
+            log.warning("message from %s for frame %s arrived after that frame was done", item.key, frame)
+            return
+        self.pending.setdefault(frame, []).append(item)
+
+    def collect(self, frame: str, deadline: float, wait: bool, receiver_pose: np.ndarray) -> list[Received]:
+        """Messages for ``frame``; waits until every live sender delivered or ``deadline`` passes."""
+        while True:
+            try:
+                while True:
+                    self._file(self.transport.inbox.get_nowait(), receiver_pose)
+            except queue.Empty:
+                pass
+            have = {m.key for m in self.pending.get(frame, [])}
+            with self.transport.alive_changed:
+                expected = self.transport.alive - {self.own_key}
+            remaining = deadline - time.monotonic()
+            if not wait or expected <= have or remaining <= 0:
+                break
+            try:
+                self._file(self.transport.inbox.get(timeout=min(remaining, 0.01)), receiver_pose)
+            except queue.Empty:
+                pass
+        self.done.add(frame)
+        return self.pending.pop(frame, [])
+
+    def missing(self, frame_items: list[Received]) -> list[str]:
+        with self.transport.alive_changed:
+            return sorted(self.transport.alive - {self.own_key} - {m.key for m in frame_items})
+
+
+def _sender_id(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
+def run_receiver(cfg: ReceiverConfig) -> int:
+    """Process ``cfg.frames`` frames; writes predictions/<timestamp>.json and stats.jsonl."""
+    detector = load_detector(cfg.weights, cfg.device)
+    dataset = OPV2VDataset(cfg.data, cfg.split)
+    stamps = _timestamps(dataset, cfg.scenario, cfg.cav, cfg.frames)
+    out = Path(cfg.out)
+    (out / "predictions").mkdir(parents=True, exist_ok=True)
+    clock = Clock(cfg.clock)
+    own_key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
+    all_keys = data_key(cfg.scenario, "*", cfg.key_template)
+    with Transport(cfg.listen, cfg.connect, cfg.allow_remote) as transport, \
+            open(out / "stats.jsonl", "w") as stats_file:
+        transport.subscribe(all_keys)  # first, so senders start while this node calibrates (messages queue)
+        transport.watch_liveliness(all_keys)
+        own_maps, checker = _make_checker(cfg, detector, dataset, stamps)
+        _wait_for_senders(transport, own_key, cfg.wait_senders, cfg.wait_senders_s)
+        inbox = FrameInbox(transport, checker, own_key)
+        for index, stamp in enumerate(tqdm(stamps, desc=f"receiver {cfg.cav}", unit="frame")):
+            stats = _receive_frame(cfg, detector, dataset, clock, checker, inbox, index, stamp, own_maps.pop(stamp, None))
+            stats_file.write(json.dumps(stats) + "\n")
+            stats_file.flush()
+    log.info("rejections over the run: %s", dict(checker.rejections))
+    return len(stamps)
+
+
+def _make_checker(cfg: ReceiverConfig, detector, dataset, stamps: list[str]) -> tuple[dict, MessageChecker]:
+    """The checker; without a configured value bound, derive it from this model's own first frames."""
+    own_maps = {}
+    if cfg.checks.value_bound is None:
+        for stamp in stamps[:cfg.calib_frames]:
+            points = _read_own_agent(dataset, cfg.scenario, cfg.cav, stamp).points
+            t0 = time.perf_counter()
+            own_maps[stamp] = (_encode(detector, points), time.perf_counter() - t0)  # reused, with its time
+        cfg.checks.value_bound = feature_bound(m for m, _ in own_maps.values())
+        log.info("value bound from %d own frames: %.4g", len(own_maps), cfg.checks.value_bound)
+    checker = MessageChecker(TrustStore.from_dir(cfg.trust), ReceiverSpec.of_detector(detector), cfg.checks)
+    return own_maps, checker
+
+
+def _wait_for_senders(transport: Transport, own_key: str, count: int, timeout_s: float) -> None:
+    """Lock-step start: block until ``count`` senders have shown up (a fast one may be done already)."""
+    deadline = time.monotonic() + timeout_s
+    with transport.alive_changed:
+        while len(transport.seen - {own_key}) < count and time.monotonic() < deadline:
+            transport.alive_changed.wait(timeout=0.1)
+        if len(transport.seen - {own_key}) < count:
+            log.warning("only %d of %d senders seen after %.0f s", len(transport.seen - {own_key}), count, timeout_s)
+
+
+def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker: MessageChecker,
+                   inbox: FrameInbox, index: int, stamp: str, own_map) -> dict:
+    """One frame: own map, collect + check sender maps, fuse, detect; returns its stats line."""
+    receiver = _read_own_agent(dataset, cfg.scenario, cfg.cav, stamp)
+    t0 = time.perf_counter()
+    if own_map is None:
+        own_map = _encode(detector, receiver.points)  # (C, H, W)
+        encode_s = time.perf_counter() - t0
+    else:
+        own_map, encode_s = own_map  # computed during calibration
+    rejected_before = Counter(checker.rejections)
+    t_wait = time.perf_counter()
+    wait = cfg.fusion != "ego"
+    items = inbox.collect(stamp, time.monotonic() + cfg.budget_ms / 1e3, wait, receiver.pose)
+    wait_s = time.perf_counter() - t_wait
+    accepted, bytes_rx, verify_ms, transport_ms, sender_encode_ms = [], {}, {}, {}, {}
+    for item in items:
+        sid = _sender_id(item.key)
+        bytes_rx[sid] = bytes_rx.get(sid, 0) + len(item.data)
+        t1 = time.perf_counter()
+        ok = checker.accept(item.data, clock.now(index), receiver.pose)
+        verify_ms[sid] = _ms(time.perf_counter() - t1)
+        if ok is not None:
+            accepted.append(ok)
+            sender_encode_ms[sid] = round(ok.header.encode_us / 1e3, 3)
+            transport_ms[sid] = round((item.recv_ns - ok.header.sent_ns) / 1e6, 3)
+    missing = inbox.missing(items)
+    accepted = _nearest(sorted(accepted, key=lambda a: a.header.sender), receiver, cfg.fusion_cfg.max_senders)
+    if cfg.fusion != "ego" and not accepted:
+        log.warning("frame %s: no sender map usable (missing %s), ego-only", stamp, missing or "none")
+    elif missing:
+        log.warning("frame %s: no map from %s within %.0f ms", stamp, missing, cfg.budget_ms)
+    t2 = time.perf_counter()
+    sender_maps = [torch.from_numpy(a.features).to(own_map.device) for a in accepted]
+    T_s2r = [sender_to_receiver(pose_to_matrix(a.header.pose), receiver.pose) for a in accepted]
+    method = cfg.fusion if accepted else "ego"
+    with torch.no_grad():
+        fused, _ = fuse_maps(own_map, sender_maps, T_s2r, detector.cfg.grid, method, cfg.fusion_cfg)  # (C, H, W)
+        fuse_s = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        detections = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
+                                     nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes)[0]
+        head_s = time.perf_counter() - t3
+    prediction = {"scenario": cfg.scenario, "timestamp": stamp, "receiver": cfg.cav, "fusion": method,
+                  "senders": [a.header.sender for a in accepted], **detections.to_json()}
+    (Path(cfg.out) / "predictions" / f"{stamp}.json").write_text(json.dumps(prediction))
+    used = [str(a.header.sender) for a in accepted]
+    arrival = max([sender_encode_ms[s] + transport_ms[s] for s in used], default=0.0)
+    receive_ms = sum(verify_ms[s] for s in used)
+    return {
+        "frame": stamp, "index": index, "fusion": method, "senders_used": [int(s) for s in used],
+        "bytes": bytes_rx, "missing": [_sender_id(k) for k in missing], "late_total": inbox.late,
+        "rejections": dict(Counter(checker.rejections) - rejected_before), "boxes": len(detections),
+        "latency_ms": {"encode": _ms(encode_s), "sender_encode": sender_encode_ms, "transport": transport_ms,
+                       "decode_verify": verify_ms, "warp_fuse": _ms(fuse_s), "head": _ms(head_s),
+                       "wait": _ms(wait_s),
+                       # capture -> boxes without waiting: own encode runs beside the senders'
+                       "end_to_end": round(max(_ms(encode_s), arrival) + receive_ms + _ms(fuse_s) + _ms(head_s), 3)},
+    }
+
+
+def _nearest(accepted: list, receiver: AgentObservation, max_senders: int) -> list:
+    """Keep the ``max_senders`` nearest senders, in sender-id order (as the offline pipeline does)."""
+    if len(accepted) <= max_senders:
+        return accepted
+    xy = receiver.pose[:2, 3]
+    distance = [np.hypot(a.header.pose[0] - xy[0], a.header.pose[1] - xy[1]) for a in accepted]
+    keep = sorted(np.argsort(distance, kind="stable")[:max_senders])
+    return [accepted[k] for k in keep]

@@ -1,0 +1,133 @@
+"""Wire format: round trips per encoding, exact byte layout, size and bomb limits."""
+import json
+import struct
+
+import lz4.frame
+import numpy as np
+import pytest
+import zstandard
+
+from coff.geometry.grid import BEVGrid
+from coff.v2v.keys import generate_private_key
+from coff.v2v.message import (COMPRESSIONS, ENCODINGS, LOSSLESS_ENCODINGS, MAGIC, Limits, MessageHeader,
+                              Rejected, RejectReason, decode_message, encode_message, parse_envelope)
+
+SHAPE = (128, 100, 88)
+POSE = [10.0, -3.5, 1.9, 0.5, 33.3, -1.0]
+KEY = generate_private_key()
+
+
+def sparse_map(seed: int = 0, occupancy: float = 0.15) -> np.ndarray:
+    """A ReLU-like (C, H, W) map whose background cells (~85 %) are exactly zero."""
+    rng = np.random.default_rng(seed)
+    occupied = rng.random(SHAPE[1:]) < occupancy
+    return (np.maximum(rng.normal(0.3, 1.0, SHAPE), 0) * occupied).astype(np.float32)
+
+
+def message(fmap=None, **kw) -> bytes:
+    args = dict(sender=2, seq=7, gen_ns=123456789, scenario="town", frame="000068", pose=POSE,
+                grid=BEVGrid(), model="pillars-abc", private_key=KEY)
+    args.update(kw)
+    return encode_message(sparse_map() if fmap is None else fmap, **args)
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+def test_round_trip_every_encoding(encoding, compression):
+    fmap = sparse_map()
+    header, decoded = decode_message(message(fmap, encoding=encoding, compression=compression), KEY.public_key())
+    assert decoded.shape == SHAPE and decoded.dtype == np.float32
+    assert header.sender == 2 and header.seq == 7 and header.frame == "000068" and header.pose == tuple(POSE)
+    assert header.bev_grid == BEVGrid()
+    if encoding in LOSSLESS_ENCODINGS:
+        assert np.array_equal(decoded, fmap)
+    else:
+        step = np.abs(fmap).max(axis=(1, 2)) / 127  # per-channel int8 step bounds the error
+        tol = step[:, None, None] / 2 + 1e-6 if "8" in encoding else np.abs(fmap) * 2**-10 + 1e-7
+        assert np.all(np.abs(decoded - fmap) <= tol)
+    assert np.array_equal(decoded == 0, fmap == 0) or "8" in encoding  # background stays exactly zero
+    assert np.all(decoded[:, ~np.any(fmap != 0, axis=0)] == 0)
+
+
+def test_byte_layout_matches_the_documented_format():
+    data = message(encoding="sparse16", compression="none")
+    magic, version, header_len = struct.unpack_from(">4sHI", data, 0)
+    assert magic == MAGIC == b"COFF" and version == 1
+    header = json.loads(data[10:10 + header_len])
+    assert list(header) == sorted(header)  # canonical: sorted keys
+    payload_end = 10 + header_len + header["payload_len"]
+    (sig_len,) = struct.unpack_from(">H", data, payload_end)
+    assert payload_end + 2 + sig_len == len(data) and 64 <= sig_len <= 72  # DER P-256
+    occupied = np.flatnonzero(np.any(sparse_map() != 0, axis=0))
+    indices = np.frombuffer(data, dtype=">u2", count=header["nnz"], offset=10 + header_len)
+    assert header["nnz"] == len(occupied) and np.array_equal(indices, occupied)
+    assert header["raw_len"] == header["payload_len"] == len(occupied) * (2 + 128 * 2)
+
+
+def test_sparse_beats_dense_and_default_fits_the_link():
+    sizes = {enc: len(message(encoding=enc, compression="zstd")) for enc in ENCODINGS}
+    assert sizes["sparse16"] < sizes["dense16"] and sizes["sparse8"] < sizes["int8"]
+    assert len(message()) <= 337_500  # the default (sparse16 + zstd) fits 27 Mbit/s at 10 Hz
+
+
+def test_per_tensor_int8_has_one_scale():
+    header, decoded = decode_message(message(encoding="int8", per_channel=False))
+    assert len(header.scale) == 1 and np.abs(decoded - sparse_map()).max() <= header.scale[0] / 2 + 1e-6
+
+
+def test_oversize_message_refused_before_parsing():
+    with pytest.raises(Rejected) as err:
+        parse_envelope(b"COFF" + bytes(200), Limits(max_message_bytes=100))
+    assert err.value.reason is RejectReason.OVERSIZE
+
+
+def _forge(header_changes: dict, payload: bytes) -> bytes:
+    """A message with a hand-made payload; header built from a valid one."""
+    base = parse_envelope(message(compression="none")).header
+    fields = {**base.__dict__, **header_changes, "payload_len": len(payload)}
+    header = MessageHeader(**fields).to_json_bytes()
+    return struct.pack(">4sHI", MAGIC, 1, len(header)) + header + payload + struct.pack(">H", 0)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_decompression_bomb_refused(compression):
+    honest = parse_envelope(message(compression="none")).header
+    bomb_raw = bytes(honest.raw_len * 50)  # 50x the declared size, compresses to a few KB
+    packed = zstandard.ZstdCompressor().compress(bomb_raw) if compression == "zstd" else lz4.frame.compress(bomb_raw)
+    assert len(packed) < honest.raw_len
+    with pytest.raises(Rejected) as err:
+        decode_message(_forge({"compression": compression}, packed))
+    assert err.value.reason is RejectReason.BOMB
+
+
+def test_declared_size_over_limit_is_refused_before_decompressing():
+    data = message(encoding="dense32", compression="zstd")
+    with pytest.raises(Rejected) as err:
+        decode_message(data, limits=Limits(max_decompressed_bytes=1_000_000))
+    assert err.value.reason is RejectReason.BOMB
+
+
+def test_length_and_index_lies_are_malformed():
+    header = parse_envelope(message(compression="none")).header
+    cases = [
+        _forge({"raw_len": header.raw_len + 1}, bytes(header.raw_len + 1)),  # raw_len disagrees with nnz
+        _forge({"nnz": 8801}, bytes(8801 * 258)),  # more cells than the grid has
+        _forge({}, b"\xff\xff" * header.nnz + bytes(header.raw_len - 2 * header.nnz)),  # index >= H*W
+        _forge({}, bytes(header.raw_len)),  # indices not strictly increasing
+    ]
+    for data in cases:
+        with pytest.raises(Rejected) as err:
+            decode_message(data)
+        assert err.value.reason in (RejectReason.MALFORMED, RejectReason.BOMB, RejectReason.OVERSIZE)
+
+
+def test_signature_detects_any_flipped_bit_and_wrong_key():
+    data = bytearray(message())
+    other = generate_private_key()
+    with pytest.raises(Rejected) as err:
+        decode_message(bytes(data), other.public_key())
+    assert err.value.reason is RejectReason.BAD_SIGNATURE
+    data[len(data) // 2] ^= 0x10  # in the payload: framing still parses
+    with pytest.raises(Rejected) as err:
+        decode_message(bytes(data), KEY.public_key())
+    assert err.value.reason is RejectReason.BAD_SIGNATURE

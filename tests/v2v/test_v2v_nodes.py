@@ -1,0 +1,138 @@
+"""Real processes on loopback: a receiver and two senders over Zenoh, against the offline pipeline."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coff.cli import main as coff_main
+from coff.data.opv2v import OPV2VDataset
+from coff.fusion.config import FusionConfig
+from coff.fusion.pipeline import detect_frame
+from coff.model.detector import load_detector
+from coff.v2v.keys import generate_keys
+
+ROOT = Path(__file__).resolve().parents[2]
+SCORE_THRESHOLD = 0.01  # low enough that the (possibly untrained) detector returns boxes
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    base = tmp_path_factory.mktemp("v2v")
+    data = base / "sim"
+    assert coff_main(["simulate", "--scenario", "multilane", "--lidar", "vlp16", "--senders", "2", "--scenarios", "1",
+                      "--frames", "3", "--split", "test", "--seed", "5", "--max-distance", "40", "--out", str(data)]) == 0
+    dataset = OPV2VDataset(data, "test")
+    scenario = dataset.scenarios()[0]
+    cavs = dataset.cav_ids(scenario)
+    generate_keys(cavs, base / "keys")
+    return {"base": base, "data": data, "dataset": dataset, "scenario": scenario, "cavs": cavs}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _node(world, role: str, cav: int, port: int, *extra: str, log: Path) -> subprocess.Popen:
+    args = [sys.executable, "-m", "coff.cli", "node", role, "--data", str(world["data"]), "--split", "test",
+            "--scenario", world["scenario"], "--cav", str(cav), "--clock", "frame"]
+    if role == "sender":
+        args += ["--key", str(world["base"] / "keys" / f"{cav}.key"), "--connect", f"tcp/127.0.0.1:{port}"]
+    else:
+        args += ["--trust", str(world["base"] / "keys" / "trust"), "--listen", f"tcp/127.0.0.1:{port}"]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(args + list(extra), cwd=ROOT, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
+
+
+def _finish(procs, timeout=240):
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p.wait(timeout=max(1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            pytest.fail("a node did not finish in time")
+
+
+def _offline(world, stamp: str, senders: list[int]):
+    frame = world["dataset"].frame(world["scenario"], stamp)
+    by_id = {a.cav_id: a for a in frame.agents}
+    frame.agents = [by_id[world["cavs"][0]]] + [by_id[s] for s in senders]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        detector = load_detector("default")
+    return detect_frame(detector, frame, "coff", FusionConfig(), score_threshold=SCORE_THRESHOLD)
+
+
+def _sorted(boxes, scores):
+    order = np.lexsort((boxes[:, 1], boxes[:, 0], -np.round(scores, 5)))
+    return boxes[order], scores[order]
+
+
+def test_two_senders_lossless_match_offline(world):
+    out, port = world["base"] / "lossless", _free_port()
+    receiver_id, senders = world["cavs"][0], world["cavs"][1:3]
+    recv = _node(world, "receiver", receiver_id, port, "--out", str(out), "--frames", "2", "--fusion", "coff",
+                 "--budget-ms", "60000", "--wait-senders", "2", "--score-threshold", str(SCORE_THRESHOLD),
+                 log=world["base"] / "recv_lossless.log")
+    sends = [_node(world, "sender", s, port, "--frames", "2", "--encoding", "dense32", "--compression", "zstd",
+                   log=world["base"] / f"send_{s}.log") for s in senders]
+    _finish([recv] + sends)
+    assert recv.returncode == 0, (world["base"] / "recv_lossless.log").read_text()[-3000:]
+    stats = [json.loads(line) for line in (out / "stats.jsonl").read_text().splitlines()]
+    assert [s["senders_used"] for s in stats] == [senders, senders]
+    assert all(s["rejections"] == {} and set(s["bytes"]) == {str(i) for i in senders} for s in stats)
+    for s in stats:
+        pred = json.loads((out / "predictions" / f"{s['frame']}.json").read_text())
+        ref = _offline(world, s["frame"], senders)
+        assert len(pred["scores"]) == len(ref) > 0
+        got_boxes, got_scores = _sorted(np.array(pred["boxes"]), np.array(pred["scores"]))
+        ref_boxes, ref_scores = _sorted(ref.boxes, ref.scores)
+        np.testing.assert_allclose(got_scores, ref_scores, atol=2e-5)  # JSON keeps 5 decimals
+        np.testing.assert_allclose(got_boxes, ref_boxes, atol=2e-4)  # and 4 for boxes
+
+
+def test_killed_sender_receiver_goes_on_lossy_within_tolerance(world):
+    out, port = world["base"] / "killed", _free_port()
+    receiver_id, (steady, doomed) = world["cavs"][0], world["cavs"][1:3]
+    recv_log = world["base"] / "recv_killed.log"
+    recv = _node(world, "receiver", receiver_id, port, "--out", str(out), "--frames", "3", "--fusion", "coff",
+                 "--budget-ms", "60000", "--wait-senders", "2", "--score-threshold", str(SCORE_THRESHOLD),
+                 log=recv_log)
+    keep = _node(world, "sender", steady, port, "--frames", "3", log=world["base"] / "send_steady.log")  # default sparse16
+    doomed_log = world["base"] / "send_doomed.log"
+    # one frame per 3 s: it is surely between frames when the receiver has finished frame 0
+    kill = _node(world, "sender", doomed, port, "--frames", "3", "--rate", "0.33", log=doomed_log)
+    stats_path, deadline = out / "stats.jsonl", time.monotonic() + 180
+    while not (stats_path.is_file() and stats_path.read_text().count("\n") >= 1) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    kill.send_signal(signal.SIGKILL)  # mid-run, no goodbye: the OS closes its socket
+    kill.wait()
+    assert sum(line.startswith("published ") for line in doomed_log.read_text().splitlines()) == 1
+    _finish([recv, keep])
+    assert recv.returncode == 0, recv_log.read_text()[-3000:]
+    stats = [json.loads(line) for line in (out / "stats.jsonl").read_text().splitlines()]
+    assert len(stats) == 3 and all((out / "predictions" / f"{s['frame']}.json").is_file() for s in stats)
+    assert [s["senders_used"] for s in stats] == [[steady, doomed], [steady], [steady]]
+    assert all(s["rejections"] == {} for s in stats)
+    assert "went away" in recv_log.read_text()
+    # lossy sparse16 vs offline fp32 on the frames fused with the steady sender alone
+    for s in stats[1:]:
+        pred = json.loads((out / "predictions" / f"{s['frame']}.json").read_text())
+        ref = _offline(world, s["frame"], [steady])
+        got = np.array(pred["boxes"]).reshape(-1, 7)
+        top = np.argsort(-ref.scores)[:20]  # the strongest boxes; the weakest can swap at max_boxes
+        dist = np.linalg.norm(got[None, :, :2] - ref.boxes[top, None, :2], axis=-1)
+        assert (dist.min(axis=1) < 0.05).all()
+        nearest = np.array(pred["scores"])[dist.argmin(axis=1)]
+        np.testing.assert_allclose(nearest, ref.scores[top], atol=1e-3)
