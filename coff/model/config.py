@@ -1,0 +1,183 @@
+"""Dataclass configs of the detector and of training, loadable from one YAML file.
+
+A config file has two sections, ``model:`` and ``train:`` (coff/configs/default.yaml); the
+checkpoint's ``config.yaml`` has the same layout.  Unknown keys raise a DataError naming the file
+and the key, so a typo never silently falls back to a default.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from coff.data.errors import DataError
+from coff.geometry.grid import BEVGrid
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
+
+
+@dataclass
+class ModelConfig:
+    """Pillar encoder, 2-D backbone and anchor head; ``grid`` fixes every map shape."""
+
+    grid: BEVGrid = field(default_factory=BEVGrid)
+    max_points_per_pillar: int = 32  # first-N points of a pillar in input order (deterministic)
+    pfn_channels: int = 32
+    block1_channels: int = 64  # stride-2 block at map resolution
+    block1_layers: int = 2  # 3x3 convs after the strided one
+    block2_channels: int = 128  # stride-4 block, upsampled back to the map
+    block2_layers: int = 2
+    up_channels: int = 64  # block2 after its transposed-conv upsampling
+    channels: int = 128  # the shared map's channels (what the wire carries)
+    bn_momentum: float = 0.1  # BatchNorm running-stat update (short CPU runs need the fast 0.1)
+    occupancy_dilation: int = 3  # max-pool kernel (map cells) of the non-empty-pillar mask
+    anchor_size: tuple[float, float, float] = (3.9, 1.6, 1.56)  # l, w, h of a car
+    anchor_z: float = -1.0  # car centre in the sensor frame: LiDAR ~1.8 m above the ground
+    anchor_rotations: tuple[float, ...] = (0.0, math.pi / 2)
+    pos_iou: float = 0.6
+    neg_iou: float = 0.45
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    smooth_l1_beta: float = 1.0 / 9.0
+    cls_weight: float = 1.0
+    reg_weight: float = 2.0
+    dir_weight: float = 0.2
+    dir_offset: float = math.pi / 4  # direction bins split at this yaw (away from 0 and 90 deg)
+    name: str = "pillars"
+
+    def __post_init__(self):
+        if isinstance(self.grid, dict):
+            self.grid = BEVGrid(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.grid.items()})
+        self.anchor_size = tuple(float(v) for v in self.anchor_size)
+        self.anchor_rotations = tuple(float(v) for v in self.anchor_rotations)
+        if len(self.anchor_size) != 3:
+            raise ValueError("ModelConfig.anchor_size must be (l, w, h)")
+        if not 0 < self.neg_iou <= self.pos_iou <= 1:
+            raise ValueError("ModelConfig: need 0 < neg_iou <= pos_iou <= 1")
+        if self.occupancy_dilation < 1 or self.occupancy_dilation % 2 == 0:
+            raise ValueError("ModelConfig.occupancy_dilation must be an odd number >= 1")
+
+    @property
+    def num_anchors_per_cell(self) -> int:
+        return len(self.anchor_rotations)
+
+    def to_dict(self) -> dict:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["grid"] = self.grid.to_dict()
+        out["anchor_size"] = list(self.anchor_size)
+        out["anchor_rotations"] = list(self.anchor_rotations)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict, path: str | Path = "<dict>") -> "ModelConfig":
+        data = dict(data)
+        if "grid" in data:
+            data["grid"] = _build(BEVGrid, data["grid"] or {}, path, "model.grid")
+        return _build(cls, data, path, "model")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "ModelConfig":
+        """Read the ``model:`` section of a config file (or the whole file if it has none)."""
+        doc = _read_yaml(path)
+        if "model" in doc:
+            return cls.from_dict(doc["model"] or {}, path)
+        return cls.from_dict({} if "train" in doc else doc, path)
+
+    def to_yaml(self, path: str | Path) -> None:
+        _write_yaml(path, {"model": self.to_dict()})
+
+
+@dataclass
+class TrainConfig:
+    """Optimiser, schedule, batching, augmentation and checkpointing of one training run."""
+
+    batch_size: int = 2  # frames per step and per process
+    epochs: int = 20
+    steps: int | None = None  # total optimiser steps; overrides epochs when set
+    lr: float = 2e-3  # OneCycle peak
+    weight_decay: float = 0.01
+    schedule: str = "onecycle"  # or "cosine"
+    pct_start: float = 0.4  # OneCycle warm-up share
+    grad_clip: float = 10.0
+    seed: int = 0
+    augment: bool = True
+    min_points: int = 1  # GT boxes kept for training need this many points (any agent; receiver for ego)
+    max_senders: int | None = None
+    val_every: int = 500  # steps; 0 disables validation
+    val_frames: int = 50  # validation frames used each time (first N)
+    ckpt_every: int = 200  # steps
+    log_every: int = 10  # steps between metrics.jsonl rows
+    num_workers: int = 0  # DataLoader workers (reading + augmentation)
+
+    def __post_init__(self):
+        if self.schedule not in ("onecycle", "cosine"):
+            raise ValueError(f"TrainConfig.schedule must be 'onecycle' or 'cosine', got {self.schedule!r}")
+        if self.batch_size < 1:
+            raise ValueError("TrainConfig.batch_size must be >= 1")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, path: str | Path = "<dict>") -> "TrainConfig":
+        return _build(cls, data, path, "train")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "TrainConfig":
+        """Read the ``train:`` section of a config file (defaults if it has none)."""
+        doc = _read_yaml(path)
+        return cls.from_dict(doc.get("train") or {}, path)
+
+
+def load_config(path: str | Path = DEFAULT_CONFIG_PATH) -> tuple[ModelConfig, TrainConfig]:
+    """Both sections of a config file; unknown top-level sections are an error.
+
+    A ``fusion:`` section is allowed and left to coff.fusion.config.FusionConfig.
+    """
+    doc = _read_yaml(path)
+    for key in doc:
+        if key not in ("model", "train", "fusion"):
+            raise DataError(path, key, "unknown section (expected 'model', 'train', 'fusion')")
+    return ModelConfig.from_dict(doc.get("model") or {}, path), TrainConfig.from_dict(doc.get("train") or {}, path)
+
+
+def save_config(path: str | Path, model_cfg: ModelConfig, train_cfg: TrainConfig | None = None) -> None:
+    """Write the config beside a checkpoint so evaluation reloads exactly what was trained."""
+    doc: dict[str, Any] = {"model": model_cfg.to_dict()}
+    if train_cfg is not None:
+        doc["train"] = train_cfg.to_dict()
+    _write_yaml(path, doc)
+
+
+def _build(cls, data: dict, path, section: str):
+    if not isinstance(data, dict):
+        raise DataError(path, section, f"expected a mapping, got {type(data).__name__}")
+    known = {f.name for f in dataclasses.fields(cls) if f.init}
+    for key in data:
+        if key not in known:
+            raise DataError(path, f"{section}.{key}", "unknown key")
+    try:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    except (TypeError, ValueError) as err:
+        raise DataError(path, section, str(err)) from err
+
+
+def _read_yaml(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    with open(path) as f:
+        doc = yaml.safe_load(f) or {}
+    if not isinstance(doc, dict):
+        raise DataError(path, None, "config must be a YAML mapping")
+    return doc
+
+
+def _write_yaml(path, doc: dict) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        yaml.safe_dump(doc, f, sort_keys=False)

@@ -1,0 +1,121 @@
+"""The cooperative detector: points -> shared 128-channel BEV map; fused map -> boxes.
+
+Fusion happens between :meth:`CooperativeDetector.encode_batch` and
+:meth:`CooperativeDetector.head` (coff.fusion), so one detector serves every fusion method.
+"""
+from __future__ import annotations
+
+import hashlib
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from torch import Tensor, nn
+
+from coff.data.types import Detections
+from coff.model.backbone import BEVBackbone
+from coff.model.config import DEFAULT_CONFIG_PATH, ModelConfig
+from coff.model.encoder import PillarEncoder
+from coff.model.head import AnchorHead, HeadOutput
+from coff.model.voxelize import PillarVoxelizer
+
+__all__ = ["CooperativeDetector", "HeadOutput", "load_detector", "WEIGHTS_DIR"]
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+
+
+class CooperativeDetector(nn.Module):
+    """PointPillars-style detector whose backbone output is the map agents exchange."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.voxelizer = PillarVoxelizer(cfg.grid, cfg.max_points_per_pillar)
+        self.encoder = PillarEncoder(cfg.grid, cfg.pfn_channels, cfg.bn_momentum)
+        self.backbone = BEVBackbone(self.encoder.out_channels, cfg.block1_channels, cfg.block1_layers,
+                                    cfg.block2_channels, cfg.block2_layers, cfg.up_channels, cfg.channels,
+                                    cfg.grid.stride, cfg.occupancy_dilation, cfg.bn_momentum)
+        self.anchor_head = AnchorHead(self.backbone.out_channels, cfg)
+        self.weights_version = "init"  # set by load_detector to the weights file's hash
+
+    @property
+    def device(self) -> torch.device:
+        return self.anchor_head.conv_cls.weight.device
+
+    def encode(self, points: Tensor) -> Tensor:
+        """(N,4) float32 sensor-frame points -> (128, H, W) shared feature map, background 0."""
+        return self.encode_batch([points])[0]
+
+    def encode_batch(self, points_list: list[Tensor]) -> Tensor:
+        """B point clouds -> (B, 128, H, W), voxelised and run through the backbone together."""
+        points_list = [torch.as_tensor(np.asarray(p) if not isinstance(p, Tensor) else p).to(self.device)
+                       for p in points_list]
+        pillars = self.voxelizer(points_list)
+        pseudo_image = self.encoder(pillars)  # (B, C_pfn, ny, nx)
+        return self.backbone(pseudo_image, pillars.occupied)  # (B, C, H, W)
+
+    def head(self, fused: Tensor) -> HeadOutput:
+        """fused (B, 128, H, W) -> raw head maps."""
+        return self.anchor_head(fused)
+
+    def forward(self, points_list: list[Tensor]) -> HeadOutput:
+        """Ego-only detection (no fusion): points -> head maps."""
+        return self.head(self.encode_batch(points_list))
+
+    def loss(self, out: HeadOutput, gt_boxes: list[Tensor]) -> dict[str, Tensor]:
+        """gt_boxes: per-sample (M,7) boxes in the receiver frame. Returns {'total','cls','reg','dir'}."""
+        return self.anchor_head.loss(out, [torch.as_tensor(np.asarray(g) if not isinstance(g, Tensor) else g)
+                                           for g in gt_boxes])
+
+    def decode(self, out: HeadOutput, score_threshold: float = 0.1, nms_iou: float = 0.15,
+               max_boxes: int = 100, pre_nms: int = 1000) -> list[Detections]:
+        """Head maps -> per-sample Detections in the sensor frame (centres inside the grid)."""
+        return self.anchor_head.decode(out, score_threshold, nms_iou, max_boxes, pre_nms)
+
+    @property
+    def model_id(self) -> str:
+        """Stable hash of the model config + weights version string."""
+        text = yaml.safe_dump(self.cfg.to_dict(), sort_keys=True) + self.weights_version
+        return f"{self.cfg.name}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+
+
+def weights_hash(path: str | Path) -> str:
+    """Short sha256 of a weights file: the weights' version in :attr:`model_id`."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def resolve_weights(path_or_name: str | Path) -> tuple[Path, Path]:
+    """A shipped name, a checkpoint dir or a .safetensors file -> (weights, config yaml)."""
+    path = Path(path_or_name)
+    if path.is_dir():
+        return path / "model.safetensors", path / "config.yaml"
+    if path.suffix == ".safetensors":
+        beside = path.with_suffix(".yaml")
+        return path, beside if beside.is_file() else path.parent / "config.yaml"
+    return WEIGHTS_DIR / f"{path_or_name}.safetensors", WEIGHTS_DIR / f"{path_or_name}.yaml"
+
+
+def load_detector(path_or_name: str | Path = "default", device: str | torch.device = "cpu") -> CooperativeDetector:
+    """Shipped weights by name ("default" = coff/weights/default.*) or a checkpoint; eval mode.
+
+    Before the default weights are shipped, "default" warns and returns a detector with seed-0
+    random weights built from coff/configs/default.yaml, so the pipeline runs end to end.
+    """
+    from safetensors.torch import load_file
+
+    weights, config = resolve_weights(path_or_name)
+    if str(path_or_name) == "default" and not weights.is_file():
+        warnings.warn(f"shipped weights {weights} not found: using a randomly initialised detector (seed 0)")
+        torch.manual_seed(0)
+        detector = CooperativeDetector(ModelConfig.from_yaml(DEFAULT_CONFIG_PATH))
+        return detector.to(device).eval()
+    if not weights.is_file():
+        raise FileNotFoundError(f"detector weights not found: {weights} (from {path_or_name!r})")
+    if not config.is_file():
+        raise FileNotFoundError(f"detector config not found beside the weights: {config}")
+    detector = CooperativeDetector(ModelConfig.from_yaml(config))
+    detector.load_state_dict(load_file(str(weights)))
+    detector.weights_version = weights_hash(weights)
+    return detector.to(device).eval()

@@ -1,0 +1,64 @@
+"""``coff train``: parse arguments, build the datasets, call coff.train.loop.train."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import yaml
+
+from coff.model.config import DEFAULT_CONFIG_PATH
+
+
+def add_commands(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train the detector (ego / early / intermediate fusion)",
+                              description="Train a detector on an OPV2V-layout dataset. Single process, "
+                                          "or DDP with: torchrun --nproc_per_node N -m coff.cli train ...")
+    p.add_argument("--data", required=True, type=Path, help="OPV2V-layout root (with train/ and validate/)")
+    p.add_argument("--fusion", default="fcooper", choices=("ego", "early", "fcooper", "coff", "coff_noenh"),
+                   help="map the head is trained on (default fcooper = maxout)")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG_PATH,
+                   help="YAML with model:, train: and optional fusion: sections")
+    p.add_argument("--out", required=True, type=Path, help="run directory (checkpoint + metrics.jsonl)")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--epochs", type=int, help="override train.epochs")
+    group.add_argument("--steps", type=int, help="total optimiser steps (overrides epochs)")
+    p.add_argument("--init", type=Path, help="start from these weights (checkpoint dir or .safetensors)")
+    p.add_argument("--split", default="train", help="training split (default train)")
+    p.add_argument("--val-split", default="validate", help="validation split; skipped if absent")
+    p.add_argument("--batch-size", type=int, help="override train.batch_size")
+    p.add_argument("--device", help="cpu / cuda (default: cuda if available)")
+    p.add_argument("--threads", type=int, help="torch CPU threads (1 is faster on an oversubscribed CPU)")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.set_defaults(func=run_train)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """Load the configs and the data, then train."""
+    from coff.data.opv2v import OPV2VDataset
+    from coff.fusion.config import FusionConfig
+    from coff.model.config import load_config
+    from coff.train.loop import train
+
+    if args.threads:
+        import torch
+        torch.set_num_threads(args.threads)
+    model_cfg, train_cfg = load_config(args.config)
+    overrides = {k: v for k, v in {"epochs": args.epochs, "steps": args.steps,
+                                   "batch_size": args.batch_size}.items() if v is not None}
+    if args.epochs is not None:
+        overrides["steps"] = None
+    train_cfg = dataclasses.replace(train_cfg, **overrides)
+    fusion_section = (yaml.safe_load(Path(args.config).read_text()) or {}).get("fusion") or {}
+    fusion_cfg = FusionConfig.from_dict(fusion_section, str(args.config))
+
+    if not (args.data / args.split).is_dir():
+        raise FileNotFoundError(f"no {args.split}/ split under {args.data}")
+    frames = OPV2VDataset(args.data, args.split, max_senders=train_cfg.max_senders)
+    val = OPV2VDataset(args.data, args.val_split) if (args.data / args.val_split).is_dir() else None
+    result = train(model_cfg, train_cfg, frames, args.out, fusion=args.fusion, fusion_cfg=fusion_cfg,
+                   val_frames=val, resume=args.resume, init=args.init, device=args.device,
+                   progress=not args.no_progress)
+    print(f"trained {result.step} steps (last loss {result.last_loss:.4f}) -> {result.out_dir}")
+    return 0

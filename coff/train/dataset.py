@@ -1,0 +1,88 @@
+"""Training frames: any sequence of CoopFrames (e.g. OPV2VDataset) + deterministic augmentation.
+
+Item keys are ``(index, epoch)`` so that a frame's augmentation depends only on
+(seed, epoch, index): a resumed run, or a DDP rank, sees exactly the frames a straight run would.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from coff.data.types import CoopFrame
+from coff.geometry.grid import BEVGrid
+
+
+class TrainFrames(torch.utils.data.Dataset):
+    """Wraps a frame sequence; ``dataset[(i, epoch)]`` is frame i, augmented if enabled."""
+
+    def __init__(self, frames: Sequence[CoopFrame], seed: int = 0, augment: bool = True):
+        self.frames = frames
+        self.seed = int(seed)
+        self.augment = augment
+        self._augment_frame = _import_augment() if augment else None
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, key) -> CoopFrame:
+        index, epoch = key if isinstance(key, tuple) else (key, 0)
+        frame = self.frames[index]
+        if self._augment_frame is not None:
+            rng = np.random.default_rng([self.seed, int(epoch), int(index)])
+            frame = self._augment_frame(frame, rng)
+        return frame
+
+
+def _import_augment():
+    try:
+        from coff.data.augment import augment_frame
+    except ModuleNotFoundError:
+        warnings.warn("coff.data.augment is not available: training without augmentation")
+        return None
+    return augment_frame
+
+
+def collate_frames(batch: list[CoopFrame]) -> list[CoopFrame]:
+    """Frames stay typed objects; fusion and the loss consume them one by one."""
+    return list(batch)
+
+
+def training_boxes(frame: CoopFrame, grid: BEVGrid, fusion: str, min_points: int = 1) -> np.ndarray:
+    """(M, 7) receiver-frame GT boxes to learn: centre inside the grid and seen by enough points.
+
+    Cooperative methods count the points of any agent, ego training only the receiver's own
+    (a car nobody in view of the receiver cannot be learnt from its cloud alone).  Frames
+    without visibility information keep every box inside the grid.
+    """
+    boxes = frame.gt_in_receiver_frame()
+    keep = grid.contains(boxes[:, :2]) if len(boxes) else np.zeros(0, dtype=bool)
+    visibility = frame.gt.visibility
+    if visibility and min_points > 0:
+        if fusion == "ego":
+            seen = visibility.get(frame.receiver.cav_id, np.zeros(len(boxes), dtype=np.int64))
+        else:
+            ids = [a.cav_id for a in frame.agents if a.cav_id in visibility]
+            seen = np.max(np.stack([visibility[i] for i in ids]), axis=0) if ids else np.zeros(len(boxes))
+        keep &= np.asarray(seen) >= min_points
+    return boxes[keep].astype(np.float32)
+
+
+def epoch_batches(num_frames: int, batch_size: int, seed: int, epoch: int,
+                  rank: int = 0, world_size: int = 1) -> list[list[tuple[int, int]]]:
+    """This rank's batches of one epoch: a seeded permutation, sharded round-robin by rank.
+
+    Every rank gets the same number of batches (the permutation is cut to a multiple of
+    world_size * batch_size, at least one batch), so DDP's collective calls always pair up.
+    """
+    order = torch.randperm(num_frames, generator=torch.Generator().manual_seed(seed * 100_003 + epoch)).tolist()
+    per_step = world_size * batch_size
+    steps = max(1, num_frames // per_step)
+    if len(order) < steps * per_step:  # tiny datasets: repeat the permutation to fill one step
+        order = (order * math.ceil(steps * per_step / max(1, len(order))))
+    order = order[:steps * per_step]
+    mine = order[rank::world_size]
+    return [[(i, epoch) for i in mine[s * batch_size:(s + 1) * batch_size]] for s in range(steps)]

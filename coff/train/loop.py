@@ -1,0 +1,221 @@
+"""The one training loop: frames -> fused maps -> head -> loss -> AdamW step (+ DDP, resume).
+
+Intermediate fusion is trained end to end: the encoder gets gradients through the warp and the
+fusion of coff.fusion.pipeline.fuse_frame.  Everything that decides the result (init, data
+order, augmentation) is seeded, so a resumed run ends with the same weights as a straight one.
+"""
+from __future__ import annotations
+
+import math
+import random
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from coff.data.types import CoopFrame
+from coff.model.config import ModelConfig, TrainConfig
+from coff.model.detector import CooperativeDetector
+from coff.train import checkpoint as ckpt
+from coff.train.dataset import TrainFrames, collate_frames, epoch_batches, training_boxes
+from coff.train.distributed import DistInfo, barrier, broadcast_buffers, init_from_env
+
+TRAINABLE_FUSIONS = ("ego", "early", "fcooper", "coff", "coff_noenh")
+
+
+def fused_map(detector: CooperativeDetector, frame: CoopFrame, fusion: str, fusion_cfg) -> Tensor:
+    """(C, H, W) map the head sees for one frame under ``fusion`` (differentiable)."""
+    from coff.fusion.pipeline import fuse_frame
+
+    return fuse_frame(detector, frame, fusion, fusion_cfg)
+
+
+class FrameLoss(nn.Module):
+    """Frames -> loss dict; a module so that DDP wraps the whole step (encode, fuse, head)."""
+
+    def __init__(self, detector: CooperativeDetector, fusion: str, fusion_cfg, min_points: int = 1):
+        super().__init__()
+        self.detector, self.fusion, self.fusion_cfg, self.min_points = detector, fusion, fusion_cfg, min_points
+
+    def forward(self, frames: list[CoopFrame]) -> dict[str, Tensor]:
+        maps = torch.stack([fused_map(self.detector, f, self.fusion, self.fusion_cfg) for f in frames])  # (B, C, H, W)
+        gt = [torch.from_numpy(training_boxes(f, self.detector.cfg.grid, self.fusion, self.min_points))
+              for f in frames]
+        return self.detector.loss(self.detector.head(maps), gt)
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    step: int
+    last_loss: float
+    seen: list[str] = field(default_factory=list)  # "scenario/timestamp" of the frames this rank trained on
+    detector: CooperativeDetector | None = None  # the trained model (this rank's copy)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def make_scheduler(optimizer, cfg: TrainConfig, total_steps: int):
+    if cfg.schedule == "onecycle":
+        return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr, total_steps=total_steps + 1,
+                                                   pct_start=cfg.pct_start, div_factor=10.0,
+                                                   final_div_factor=100.0, cycle_momentum=False)
+    return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(total_steps, 1), eta_min=cfg.lr * 0.01)
+
+
+def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence[CoopFrame], out_dir: str | Path,
+          fusion: str = "ego", fusion_cfg=None, val_frames: Sequence[CoopFrame] | None = None,
+          resume: bool = False, init: str | Path | None = None, device: str | torch.device | None = None,
+          stop_at: int | None = None, progress: bool = True, rank: int | None = None) -> TrainResult:
+    """Train a detector into ``out_dir``; ``stop_at`` ends this call early (the schedule still
+    spans the full run), ``resume`` continues from ``out_dir``'s checkpoint. ``rank`` is
+    ignored (spawn_local passes it); the process group comes from the environment."""
+    if fusion not in TRAINABLE_FUSIONS:
+        raise ValueError(f"--fusion must be one of {TRAINABLE_FUSIONS}, got {fusion!r}")
+    if len(train_frames) == 0:
+        raise ValueError("no training frames")
+    if fusion_cfg is None:
+        from coff.fusion.config import FusionConfig
+        fusion_cfg = FusionConfig()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device = torch.device(device) if device is not None else default_device()
+    info = init_from_env(device)
+    if device.type == "cuda":
+        device = torch.device("cuda", info.local_rank)
+
+    seed_everything(train_cfg.seed)
+    detector = CooperativeDetector(model_cfg).to(device)
+    if init is not None:
+        ckpt.load_weights(init, detector)
+    objective = FrameLoss(detector, fusion, fusion_cfg, train_cfg.min_points)
+    step_module: nn.Module = objective
+    if info.enabled:
+        step_module = nn.parallel.DistributedDataParallel(
+            objective, device_ids=[device.index] if device.type == "cuda" else None)
+    optimizer = torch.optim.AdamW(detector.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+
+    data = TrainFrames(train_frames, train_cfg.seed, train_cfg.augment)
+    batches_of = lambda epoch: epoch_batches(len(data), train_cfg.batch_size, train_cfg.seed, epoch,
+                                             info.rank, info.world_size)
+    steps_per_epoch = len(batches_of(0))
+    total = train_cfg.steps or train_cfg.epochs * steps_per_epoch
+    scheduler = make_scheduler(optimizer, train_cfg, total)
+
+    step = 0
+    if resume and (out_dir / ckpt.STATE_FILE).is_file():
+        state = ckpt.load_checkpoint(out_dir, detector, optimizer, scheduler)
+        planned = state["extra"].get("total_steps", total)
+        if planned != total:
+            raise ValueError(f"--resume: {out_dir} was planned for {planned} steps, not {total}; resume with the "
+                             f"same --steps/--epochs, or start a new run from it with --init")
+        step = state["step"]
+        if info.is_main:
+            ckpt.truncate_metrics(out_dir, step)
+    elif resume:
+        warnings.warn(f"--resume: no checkpoint in {out_dir}, starting from step 0")
+    elif info.is_main and (out_dir / ckpt.METRICS_FILE).exists():
+        (out_dir / ckpt.METRICS_FILE).unlink()  # a fresh run starts a fresh curve
+    end = total if stop_at is None else min(total, stop_at)
+
+    result = TrainResult(out_dir, step, float("nan"))
+    bar = tqdm(total=total, initial=step, desc=f"train {fusion}", disable=not (progress and info.is_main),
+               dynamic_ncols=True)
+    started = time.time()
+    while step < end:
+        epoch, skip = divmod(step, steps_per_epoch)
+        loader = torch.utils.data.DataLoader(data, batch_sampler=batches_of(epoch)[skip:],
+                                             collate_fn=collate_frames, num_workers=train_cfg.num_workers)
+        for frames in loader:
+            detector.train()
+            losses = step_module(frames)
+            if not torch.isfinite(losses["total"]):
+                raise FloatingPointError(f"non-finite loss at step {step} (frames "
+                                         f"{[f'{f.scenario}/{f.timestamp}' for f in frames]})")
+            optimizer.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(detector.parameters(), train_cfg.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            result.seen += [f"{f.scenario}/{f.timestamp}" for f in frames]
+            result.last_loss = float(losses["total"].detach())
+            bar.update(1)
+            bar.set_postfix(loss=f"{result.last_loss:.3f}", cls=f"{float(losses['cls']):.3f}",
+                            reg=f"{float(losses['reg']):.3f}")
+            if info.is_main and (step % train_cfg.log_every == 0 or step == end):
+                ckpt.append_metrics(out_dir, {
+                    "step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
+                    "time_s": round(time.time() - started, 2),
+                    **{k: float(v.detach()) for k, v in losses.items()}})
+            if val_frames and train_cfg.val_every and step % train_cfg.val_every == 0 and info.is_main:
+                subset = [val_frames[i] for i in range(min(train_cfg.val_frames, len(val_frames)))]
+                row = validate(detector, subset, fusion, fusion_cfg, train_cfg.min_points)
+                ckpt.append_metrics(out_dir, _finite({"step": step, **row}))
+                if progress:
+                    bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items()))
+            if step % train_cfg.ckpt_every == 0 and step < end:
+                _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion, total)
+            if step >= end:
+                break
+    bar.close()
+    _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion, total)
+    result.step, result.detector = step, detector
+    return result
+
+
+def _finite(row: dict) -> dict:
+    """JSON has no NaN: undefined metrics are written as null."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}
+
+
+def _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info: DistInfo, fusion,
+          total: int) -> None:
+    broadcast_buffers(detector)  # BatchNorm stats of rank 0 everywhere: every rank's model is the same
+    if info.is_main:
+        ckpt.save_checkpoint(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step,
+                             extra={"fusion": fusion, "world_size": info.world_size, "total_steps": total})
+    barrier()
+
+
+@torch.no_grad()
+def validate(detector: CooperativeDetector, frames: Sequence[CoopFrame], fusion: str, fusion_cfg,
+             min_points: int = 1, score_threshold: float = 0.3, iou: float = 0.5) -> dict[str, float]:
+    """Mean validation loss and a cheap proxy of detection quality (not AP).
+
+    ``val_recall50``: share of learnable GT boxes matched by a detection (score >= 0.3, BEV
+    IoU >= 0.5); ``val_precision50``: share of those detections that match a GT box.
+    """
+    from coff.geometry.iou import bev_iou
+
+    was_training = detector.training
+    detector.eval()
+    losses, matched_gt, n_gt, matched_det, n_det = [], 0, 0, 0, 0
+    for frame in tqdm(frames, desc="validate", leave=False, disable=True):
+        gt = training_boxes(frame, detector.cfg.grid, fusion, min_points)
+        out = detector.head(fused_map(detector, frame, fusion, fusion_cfg)[None])
+        losses.append(float(detector.loss(out, [torch.from_numpy(gt)])["total"]))
+        det = detector.decode(out, score_threshold=score_threshold)[0]
+        n_gt, n_det = n_gt + len(gt), n_det + len(det)
+        if len(gt) and len(det):
+            overlap = bev_iou(det.boxes, gt.astype(np.float64)) >= iou  # (N, M)
+            matched_gt += int(overlap.any(axis=0).sum())
+            matched_det += int(overlap.any(axis=1).sum())
+    detector.train(was_training)
+    return {"val_loss": float(np.mean(losses)) if losses else math.nan,
+            "val_recall50": matched_gt / n_gt if n_gt else math.nan,
+            "val_precision50": matched_det / n_det if n_det else math.nan}
