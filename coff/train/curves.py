@@ -1,0 +1,33 @@
+"""The loss curve of a run: ``metrics.jsonl`` (written by the training loop) -> PNG."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from matplotlib.figure import Figure
+
+
+def read_metrics(path: str | Path) -> tuple[list[dict], list[dict]]:
+    """Split a run's metrics.jsonl into (training rows, validation rows)."""
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    return [r for r in rows if "total" in r], [r for r in rows if "val_loss" in r]
+
+
+def plot_loss_curve(runs: dict[str, str | Path], out: str | Path) -> Path:
+    """Training loss (and validation loss as markers) against step, one line per named run."""
+    fig = Figure(figsize=(7, 4), dpi=120)
+    ax = fig.add_subplot()
+    for name, run_dir in runs.items():
+        train, val = read_metrics(Path(run_dir) / "metrics.jsonl")
+        line, = ax.plot([r["step"] for r in train], [r["total"] for r in train], lw=0.8, label=f"{name} train")
+        if val:
+            ax.plot([r["step"] for r in val], [r["val_loss"] for r in val], "o--", color=line.get_color(),
+                    label=f"{name} validation")
+    ax.set_xlabel("step (batch of 2 cooperative frames)")
+    ax.set_ylabel("loss (focal cls + smooth-L1 reg + dir)")
+    ax.set_title("Training loss of the shipped weights")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out)
+    return Path(out)
