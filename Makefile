@@ -20,8 +20,15 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest tests
 
+BENCH_DATA := bench_data
+
 bench: $(STAMP)
+	$(BIN)/coff simulate --scenario mix --lidar vlp16 --senders 3 --scenarios 3 --frames 3 --split test --seed 7 --out $(BENCH_DATA)
 	$(BIN)/python bench/sim.py
+	$(BIN)/python bench/detector.py --data $(BENCH_DATA) --split test
+	$(BIN)/python bench/fusion.py --weights default
+	$(BIN)/python bench/v2v.py --data $(BENCH_DATA) --split test --frames 4
+	$(BIN)/python bench/encoding_ap.py --data $(BENCH_DATA) --split test
 
 clean:
-	rm -rf $(VENV) report build *.egg-info
+	rm -rf $(VENV) report build *.egg-info $(BENCH_DATA)

@@ -1,0 +1,105 @@
+"""What each cooperation method puts on the air per frame, in bytes.
+
+The paper's argument for feature fusion is bandwidth: raw points (Cooper) are large, a feature
+map is "a fraction of the original data size", and boxes (late fusion) are tiny.  The functions
+here count payload bytes from formulas (no framing); :func:`wire_bytes` measures a real signed
+V2V message (:mod:`coff.v2v.message`, default sparse16 + zstd) when that module is present.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+FLOAT32_BYTES = 4
+FLOAT16_BYTES = 2
+POINT_FIELDS = 4  # x, y, z, intensity
+BOX_FIELDS_ON_WIRE = 8  # 7-DoF box + score, float32
+LINK_RATE_BPS = 27e6  # the paper's 27 Mbit/s DSRC-class link
+FRAME_RATE_HZ = 10.0
+LINK_BUDGET_BYTES = int(LINK_RATE_BPS / FRAME_RATE_HZ / 8)  # 2.7 Mbit = 337,500 bytes per frame
+
+
+def raw_points_bytes(n_points: int) -> int:
+    """Bytes of a raw cloud sent as float32 (x, y, z, intensity): Cooper's payload."""
+    return int(n_points) * POINT_FIELDS * FLOAT32_BYTES
+
+
+def dense_map_bytes(shape: tuple[int, int, int], bytes_per_value: int = FLOAT32_BYTES) -> int:
+    """Bytes of a dense (C, H, W) feature map at ``bytes_per_value`` per element."""
+    c, h, w = shape
+    return int(c) * int(h) * int(w) * int(bytes_per_value)
+
+
+def cell_index_bytes(n_cells: int) -> int:
+    """Smallest unsigned integer width (2 or 4 bytes) that indexes ``n_cells`` flat cells."""
+    return 2 if n_cells <= 2 ** 16 else 4
+
+
+def sparse_map_bytes(n_nonzero_cells: int, shape: tuple[int, int, int],
+                     bytes_per_value: int = FLOAT16_BYTES) -> int:
+    """Bytes of a cell-sparse map: a uint32 count, one flat index per non-zero cell, C values each.
+
+    Cell-sparse (not element-sparse) because the encoder zeroes whole background cells, so a cell
+    is either empty or carries all C channels.
+    """
+    c, h, w = shape
+    per_cell = cell_index_bytes(h * w) + int(c) * int(bytes_per_value)
+    return 4 + int(n_nonzero_cells) * per_cell
+
+
+def nonzero_cells(feature_map) -> int:
+    """Number of (H, W) cells with any non-zero channel in a (C, H, W) map (numpy or torch)."""
+    if hasattr(feature_map, "detach"):
+        return int((feature_map.detach() != 0).any(dim=0).sum().item())
+    return int(np.count_nonzero(np.any(np.asarray(feature_map) != 0, axis=0)))
+
+
+def boxes_bytes(n_boxes: int) -> int:
+    """Bytes of a box list sent as float32 (x, y, z, l, w, h, yaw, score): late fusion's payload."""
+    return int(n_boxes) * BOX_FIELDS_ON_WIRE * FLOAT32_BYTES
+
+
+SIGNATURE_BYTES = 72  # upper bound of a DER ECDSA P-256 signature, added to unsigned wire sizes
+
+
+def wire_bytes(feature_map, grid) -> int | None:
+    """Size of a real V2V message (default encoding and compression, signed) carrying ``feature_map``.
+
+    None when :mod:`coff.v2v.message` is not available.  The message is built unsigned and the
+    signature's upper bound is added, so no key is needed.
+    """
+    try:
+        from coff.v2v import message
+    except ImportError:
+        return None
+    data = message.encode_message(feature_map, sender=1, seq=0, gen_ns=0, scenario="eval", frame="000000",
+                                  pose=np.zeros(6), grid=grid, model="eval")
+    return len(data) + SIGNATURE_BYTES  # ``data`` already ends with the u16 signature length (0)
+
+
+def map_payloads(feature_map, grid=None) -> dict[str, int]:
+    """Bytes of one sender's map under each encoding: dense32, dense16, sparse32, sparse16 (+ wire)."""
+    shape = tuple(int(s) for s in feature_map.shape)
+    cells = nonzero_cells(feature_map)
+    sizes = {
+        "dense32": dense_map_bytes(shape, FLOAT32_BYTES),
+        "dense16": dense_map_bytes(shape, FLOAT16_BYTES),
+        "sparse32": sparse_map_bytes(cells, shape, FLOAT32_BYTES),
+        "sparse16": sparse_map_bytes(cells, shape, FLOAT16_BYTES),
+    }
+    if grid is not None:
+        wire = wire_bytes(feature_map, grid)
+        if wire is not None:
+            sizes["wire"] = wire
+    return sizes
+
+
+def fits_link(bytes_per_frame: float, budget: int = LINK_BUDGET_BYTES) -> bool:
+    """Whether a payload of ``bytes_per_frame`` fits the 27 Mbit/s, 10 Hz budget (NaN -> False)."""
+    return bool(not math.isnan(bytes_per_frame) and bytes_per_frame <= budget)
+
+
+def megabits(n_bytes: float) -> float:
+    """Bytes -> Mbit (10^6 bits), for the report."""
+    return n_bytes * 8 / 1e6

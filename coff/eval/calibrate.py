@@ -1,0 +1,291 @@
+"""Calibrating CoFF's constants (t1, t2, c1, c2, x_max, Y) on a user's own data.
+
+The paper says its constants "are derived from intensive experiments on our autonomous
+platform"; on another encoder the scale of S can be entirely different (every sender could land
+in one branch of X).  So: encode the validation split once, keep the maps, and run a coordinate
+search where each candidate only re-runs fusion + head + decode; then compare the calibrated
+constants with the paper's on the test split.  The result is a FusionConfig YAML that
+``coff eval --fusion-config`` accepts.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+import yaml
+from tqdm import tqdm
+
+from coff.data.types import CoopFrame, Detections
+from coff.eval import metrics
+from coff.eval.experiments import (EvalConfig, FrameRecord, counted_gt, encode_frame, evaluate_records,
+                                   scenario_kind, selected_senders)
+from coff.fusion.config import FusionConfig
+from coff.fusion.pipeline import fuse_maps
+
+PAPER_CONSTANTS = {"t1": 0.15, "t2": 0.30, "c1": 1.2, "c2": 1.5, "x_max": 1.8, "y": 2.0}
+CALIBRATED_KEYS = tuple(PAPER_CONSTANTS)
+FIXED_CANDIDATES = {
+    "c1": (0.8, 1.0, 1.2, 1.5, 2.0),
+    "c2": (1.0, 1.2, 1.5, 1.8, 2.2),
+    "x_max": (1.0, 1.2, 1.5, 1.8, 2.2, 2.7),
+    "y": (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0),
+}
+S_QUANTILES = (10, 25, 50, 75, 90)  # t1 / t2 candidates are taken where the observed S actually lies
+
+
+@dataclass
+class SearchResult:
+    """Best parameters, their score, and every (parameters, score) tried in order."""
+
+    best: dict[str, float]
+    score: float
+    history: list[tuple[dict[str, float], float]] = field(default_factory=list)
+
+
+def coordinate_search(objective: Callable[[dict], float], start: dict[str, float],
+                      candidates: dict[str, Sequence[float]], rounds: int = 2,
+                      is_valid: Callable[[dict], bool] | None = None, progress: bool = False) -> SearchResult:
+    """Maximise ``objective`` one parameter at a time over its candidates, for up to ``rounds`` passes.
+
+    Each parameter takes the best of its candidates with the others held at their current best;
+    a candidate must beat the current score strictly (ties keep the earlier value, so the start
+    wins ties).  Stops early when a pass changes nothing.  Scores are memoised.
+    """
+    seen: dict[tuple, float] = {}
+    history: list[tuple[dict[str, float], float]] = []
+
+    def score_of(params: dict) -> float:
+        key = tuple(sorted(params.items()))
+        if key not in seen:
+            value = float(objective(dict(params)))
+            seen[key] = value if math.isfinite(value) else -math.inf
+            history.append((dict(params), seen[key]))
+        return seen[key]
+
+    best = dict(start)
+    best_score = score_of(best)
+    total = rounds * sum(len(v) for v in candidates.values())
+    bar = tqdm(total=total, desc="calibrate", disable=not progress, unit="cand")
+    for _ in range(rounds):
+        changed = False
+        for name, values in candidates.items():
+            for value in values:
+                bar.update(1)
+                trial = {**best, name: float(value)}
+                if trial == best or (is_valid is not None and not is_valid(trial)):
+                    continue
+                score = score_of(trial)
+                if score > best_score:
+                    best, best_score, changed = trial, score, True
+        if not changed:
+            break
+    bar.close()
+    return SearchResult(best, best_score, history)
+
+
+def valid_constants(params: dict) -> bool:
+    """The X rule needs 0 <= t1 <= t2."""
+    return 0 <= params["t1"] <= params["t2"]
+
+
+def candidate_grid(s_observed: np.ndarray, start: dict[str, float]) -> dict[str, tuple[float, ...]]:
+    """Candidates per constant: fixed grids for c1, c2, x_max, Y; S quantiles plus the start for t1, t2."""
+    s = np.asarray(s_observed, dtype=float)
+    s = s[np.isfinite(s)]
+    quantiles = [float(f"{q:.4g}") for q in np.percentile(s, S_QUANTILES)] if len(s) else []
+    thresholds = tuple(sorted({*quantiles, start["t1"], start["t2"], PAPER_CONSTANTS["t1"], PAPER_CONSTANTS["t2"]}))
+    return {"t1": thresholds, "t2": thresholds, **FIXED_CANDIDATES}
+
+
+@dataclass
+class CachedFrame:
+    """A frame's encoder maps stored cell-sparse (background cells are exactly zero) + its GT."""
+
+    scenario: str
+    kind: str
+    timestamp: str
+    shape: tuple[int, int, int]
+    cells: list[torch.Tensor]  # per agent: flat indices of non-zero cells
+    values: list[torch.Tensor]  # per agent: (C, K) values of those cells
+    transforms: list[np.ndarray]
+    gt_boxes: np.ndarray
+    gt_stats: dict[str, int]
+
+    def maps(self) -> torch.Tensor:
+        """(1 + K, C, H, W) dense maps, rebuilt exactly."""
+        c, h, w = self.shape
+        out = torch.zeros(len(self.cells), c, h * w, dtype=self.values[0].dtype, device=self.values[0].device)
+        for k, (idx, vals) in enumerate(zip(self.cells, self.values)):
+            out[k][:, idx] = vals
+        return out.reshape(len(self.cells), c, h, w)
+
+
+def cache_frames(detector, frames: Iterable[CoopFrame], fusion_cfg: FusionConfig, cfg: EvalConfig,
+                 n_frames: int | None = None, progress: bool = True) -> list[CachedFrame]:
+    """Encode every frame once and keep the maps cell-sparse."""
+    cached = []
+    grid = detector.cfg.grid
+    for frame in tqdm(frames, total=n_frames, desc="encode", disable=not progress, unit="frame"):
+        senders = selected_senders(frame, fusion_cfg)
+        encoded = encode_frame(detector, frame, senders)
+        maps = encoded.maps.detach()
+        flat = maps.reshape(maps.shape[0], maps.shape[1], -1)  # (1 + K, C, H*W)
+        cells = [torch.nonzero(m.abs().amax(dim=0) > 0).flatten() for m in flat]
+        gt_boxes, gt_stats = counted_gt(frame, grid, cfg)
+        cached.append(CachedFrame(frame.scenario, scenario_kind(frame.scenario), frame.timestamp,
+                                  tuple(maps.shape[1:]), cells, [m[:, idx] for m, idx in zip(flat, cells)],
+                                  encoded.transforms, gt_boxes, gt_stats))
+    return cached
+
+
+def detect_cached(detector, frame: CachedFrame, method: str, fusion_cfg: FusionConfig,
+                  score_threshold: float) -> tuple[Detections, list]:
+    """Fusion + head + decode of one cached frame (feature-level methods and ego)."""
+    maps = frame.maps()
+    with torch.no_grad():
+        fused, infos = fuse_maps(maps[0], list(maps[1:]), frame.transforms, detector.cfg.grid, method, fusion_cfg)
+        out = detector.head(fused[None])  # (1, C, H, W) -> head maps
+        dets = detector.decode(out, score_threshold=score_threshold, nms_iou=fusion_cfg.nms_iou,
+                               max_boxes=fusion_cfg.max_boxes)[0]
+    return dets, infos
+
+
+def records_for(detector, cached: Sequence[CachedFrame], configs: dict[str, tuple[str, FusionConfig]],
+                cfg: EvalConfig) -> list[FrameRecord]:
+    """FrameRecords holding one detection set per named (method, FusionConfig)."""
+    records = []
+    for frame in cached:
+        record = FrameRecord(frame.scenario, frame.kind, "", frame.timestamp, len(frame.cells) - 1,
+                             frame.gt_boxes, frame.gt_stats)
+        for name, (method, fusion_cfg) in configs.items():
+            record.detections[name], infos = detect_cached(detector, frame, method, fusion_cfg,
+                                                           cfg.cache_score_threshold)
+            if infos:
+                record.infos[name] = [{"s": np.asarray(i.s).tolist()} for i in infos]
+        records.append(record)
+    return records
+
+
+def ap_objective(detector, cached: Sequence[CachedFrame], base: FusionConfig, cfg: EvalConfig) -> Callable[[dict], float]:
+    """params -> AP (IoU 0.5, all scores, whole split) of CoFF with those constants."""
+    def objective(params: dict) -> float:
+        fusion_cfg = dataclasses.replace(base, **params)
+        frames = []
+        for frame in cached:
+            dets, _ = detect_cached(detector, frame, "coff", fusion_cfg, cfg.cache_score_threshold)
+            frames.append(metrics.FrameEval(dets.boxes, dets.scores, frame.gt_boxes))
+        result = metrics.evaluate(frames, iou_threshold=cfg.iou_threshold, score_threshold=cfg.score_threshold,
+                                  bins=cfg.bins, iou=cfg.iou)
+        return float(result["all"]["ap"])
+    return objective
+
+
+def observed_s(detector, cached: Sequence[CachedFrame], base: FusionConfig) -> np.ndarray:
+    """Every S of every sender (and channel) on the cached frames under ``base.s_mode``."""
+    values = []
+    for frame in cached:
+        if len(frame.cells) < 2:
+            continue
+        maps = frame.maps()
+        with torch.no_grad():
+            _, infos = fuse_maps(maps[0], list(maps[1:]), frame.transforms, detector.cfg.grid, "coff", base)
+        for info in infos:
+            values.extend(np.ravel(info.s).tolist())
+    return np.asarray(values, dtype=float)
+
+
+@dataclass
+class CalibrationResult:
+    calibrated: FusionConfig
+    search: SearchResult
+    validate: dict  # AP on the validation split: paper vs calibrated
+    test: dict  # near/far/all blocks on the test split: paper vs calibrated (+ fcooper)
+    s_observed: dict
+
+    def to_dict(self) -> dict:
+        return {"calibrated": {k: getattr(self.calibrated, k) for k in CALIBRATED_KEYS},
+                "paper": dict(PAPER_CONSTANTS), "s_mode": self.calibrated.s_mode,
+                "validate_ap": self.validate, "test": self.test, "s_observed": self.s_observed,
+                "candidates_tried": len(self.search.history)}
+
+
+def calibrate(detector, val_frames: Sequence[CachedFrame], test_frames: Sequence[CachedFrame],
+              base: FusionConfig | None = None, cfg: EvalConfig | None = None, rounds: int = 2,
+              candidates: dict[str, Sequence[float]] | None = None, progress: bool = True) -> CalibrationResult:
+    """Coordinate search of CoFF's constants on ``val_frames``; paper vs calibrated on ``test_frames``."""
+    base = base or FusionConfig()
+    cfg = cfg or EvalConfig()
+    paper = dataclasses.replace(base, **PAPER_CONSTANTS)
+    start = {k: getattr(paper, k) for k in CALIBRATED_KEYS}
+    s = observed_s(detector, val_frames, paper)
+    grid = candidates or candidate_grid(s, start)
+    search = coordinate_search(ap_objective(detector, val_frames, base, cfg), start, grid, rounds,
+                               valid_constants, progress)
+    calibrated = dataclasses.replace(base, **search.best)
+    test = {}
+    if test_frames:
+        records = records_for(detector, test_frames, {"paper": ("coff", paper), "calibrated": ("coff", calibrated),
+                                                      "fcooper": ("fcooper", paper), "ego": ("ego", paper)}, cfg)
+        test = {name: evaluate_records(records, name, cfg) for name in ("ego", "fcooper", "paper", "calibrated")}
+    s_stats = {"n": int(len(s))}
+    if len(s):
+        s_stats.update({f"p{q}": float(v) for q, v in zip(S_QUANTILES, np.percentile(s, S_QUANTILES))})
+    validate = {"paper": search.history[0][1], "calibrated": search.score}
+    return CalibrationResult(calibrated, search, validate, test, s_stats)
+
+
+def write_calibration(result: CalibrationResult, path: str | Path) -> Path:
+    """FusionConfig YAML (under ``fusion:``) with the calibration record beside it (``calibration:``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"fusion": result.calibrated.to_dict(), "calibration": _plain(result.to_dict())}
+    path.write_text("# coff calibrate: FusionConfig for `coff eval --fusion-config` (only `fusion:` is read)\n"
+                    + yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def _plain(value):
+    """numpy / NaN -> YAML-safe python values (NaN -> None)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(float(value)) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def run_calibration(data: Path, weights: str = "default", out: Path = Path("calib.yaml"), val_split: str = "validate",
+                    test_split: str | None = "test", base: FusionConfig | None = None, cfg: EvalConfig | None = None,
+                    rounds: int = 2, max_frames: int | None = None, device: str = "auto",
+                    progress: bool = True) -> tuple[CalibrationResult, Path]:
+    """``coff calibrate``: cache both splits' maps, search on validation, compare on test, write YAML."""
+    import itertools
+
+    from coff.data.opv2v import OPV2VDataset
+    from coff.eval.experiments import dataset_frames
+    from coff.eval.report import resolve_device
+    from coff.model.detector import load_detector
+
+    base = base or FusionConfig()
+    cfg = cfg or EvalConfig()
+    detector = load_detector(weights, device=resolve_device(device))
+
+    def cached(split: str) -> list[CachedFrame]:
+        dataset = OPV2VDataset(data, split)
+        n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
+        return cache_frames(detector, itertools.islice(dataset_frames(dataset), n), base, cfg, n, progress)
+
+    val = cached(val_split)
+    if not val:
+        raise FileNotFoundError(f"no frames in {Path(data) / val_split}")
+    test = cached(test_split) if test_split else []
+    result = calibrate(detector, val, test, base, cfg, rounds, progress=progress)
+    return result, write_calibration(result, out)

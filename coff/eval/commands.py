@@ -1,0 +1,110 @@
+"""``coff eval``, ``coff calibrate`` and ``coff demo``: parse arguments, call coff.eval."""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def add_commands(subparsers) -> None:
+    """Register eval, calibrate and demo."""
+    p = subparsers.add_parser("eval", help="run every fusion method on a split; write metrics.json and report.md")
+    p.add_argument("--data", required=True, type=Path, help="OPV2V-layout root")
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", default=Path("report"), type=Path)
+    _common(p)
+    p.set_defaults(func=cmd_eval)
+
+    p = subparsers.add_parser("calibrate", help="search CoFF's constants on the validation split")
+    p.add_argument("--data", required=True, type=Path)
+    p.add_argument("--weights", default="default")
+    p.add_argument("--out", default=Path("calib.yaml"), type=Path, help="FusionConfig YAML to write")
+    p.add_argument("--val-split", default="validate")
+    p.add_argument("--test-split", default="test", help="split on which paper and calibrated constants are compared "
+                                                         "('none' to skip)")
+    p.add_argument("--fusion-config", type=Path, help="start from this FusionConfig (s_mode etc.)")
+    p.add_argument("--rounds", type=int, default=2, help="coordinate-search passes")
+    p.add_argument("--max-frames", type=int, help="use at most this many frames per split")
+    p.add_argument("--min-points", type=int, default=1)
+    p.add_argument("--device", default="auto")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = subparsers.add_parser("demo", help="simulate a small test set, run every method, write the report")
+    p.add_argument("--out", default=Path("report"), type=Path)
+    p.add_argument("--data", type=Path, help="where the demo set is simulated (default OUT/data)")
+    p.add_argument("--seed", type=int, default=2021)
+    p.add_argument("--scenarios-per-row", type=int, default=3)
+    p.add_argument("--frames", type=int, default=3, help="frames per scenario")
+    _common(p)
+    p.set_defaults(func=cmd_demo)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights", default="default", help="shipped name or checkpoint (maxout-trained)")
+    p.add_argument("--trained-weights", default="coff_trained",
+                   help="CoFF-trained weights for the coff_trained column ('none' to skip)")
+    p.add_argument("--fusion-config", type=Path, help="FusionConfig YAML (e.g. from coff calibrate)")
+    p.add_argument("--min-points", type=int, default=1, help="GT needs >= this many points in any agent (0: all cars)")
+    p.add_argument("--iou", choices=("bev", "3d"), default="bev")
+    p.add_argument("--no-studies", action="store_true", help="skip the Y / X sensitivity and 1-3 sender studies")
+    p.add_argument("--max-frames", type=int)
+    p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+
+
+def _configs(args):
+    from coff.eval.experiments import EvalConfig
+    from coff.fusion.config import FusionConfig
+
+    fusion_cfg = FusionConfig.from_yaml(args.fusion_config) if getattr(args, "fusion_config", None) else FusionConfig()
+    cfg = EvalConfig(min_points=args.min_points, iou=getattr(args, "iou", "bev"),
+                     sensitivity=not getattr(args, "no_studies", False),
+                     senders_study=not getattr(args, "no_studies", False))
+    return fusion_cfg, cfg
+
+
+def _evaluate(args, data: Path, split: str) -> dict:
+    from coff.eval.report import evaluate_split, main_table
+
+    fusion_cfg, cfg = _configs(args)
+    summary, paths = evaluate_split(data, split, args.weights, args.out, args.trained_weights, fusion_cfg, cfg,
+                                    args.device, args.max_frames)
+    print(main_table(summary))
+    print(f"wrote {paths['metrics']} and {paths['report']} ({len(paths) - 2} figures)")
+    return summary
+
+
+def cmd_eval(args) -> int:
+    _evaluate(args, args.data, args.split)
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from coff.eval.calibrate import run_calibration
+
+    fusion_cfg, cfg = _configs(args)
+    test_split = None if args.test_split == "none" else args.test_split
+    result, path = run_calibration(args.data, args.weights, args.out, args.val_split, test_split, fusion_cfg, cfg,
+                                   args.rounds, args.max_frames, args.device)
+    d = result.to_dict()
+    print(f"validation AP: paper constants {d['validate_ap']['paper']:.4f} -> calibrated {d['validate_ap']['calibrated']:.4f}")
+    print("calibrated: " + ", ".join(f"{k}={v:g}" for k, v in d["calibrated"].items()))
+    for name, block in d["test"].items():
+        print(f"test {name:>10}: AP {_fmt(block['all']['ap'])}  recall near {_fmt(block['near']['recall'])}"
+              f"  far {_fmt(block['far']['recall'])}")
+    print(f"wrote {path}")
+    return 0
+
+
+def _fmt(value) -> str:
+    return "–" if value is None else f"{100 * value:.1f}%"
+
+
+def cmd_demo(args) -> int:
+    from coff.eval.experiments import make_demo_data
+
+    start = time.perf_counter()
+    data = args.data or args.out / "data"
+    make_demo_data(data, "test", args.seed, args.scenarios_per_row, args.frames)
+    _evaluate(args, data, "test")
+    print(f"demo finished in {time.perf_counter() - start:.0f} s")
+    return 0

@@ -1,0 +1,80 @@
+"""Coordinate search picks the best candidate; the calibration YAML loads as a FusionConfig."""
+import math
+
+import numpy as np
+
+from coff.eval.calibrate import (PAPER_CONSTANTS, CalibrationResult, SearchResult, candidate_grid,
+                                 coordinate_search, valid_constants, write_calibration)
+from coff.fusion.config import FusionConfig
+
+START = dict(PAPER_CONSTANTS)
+
+
+def _peaked(target: dict):
+    calls = []
+
+    def objective(params):
+        calls.append(dict(params))
+        return -sum((params[k] - v) ** 2 for k, v in target.items())
+    return objective, calls
+
+
+def test_search_finds_the_constructed_optimum():
+    target = {"t1": 0.05, "t2": 0.4, "c1": 2.0, "c2": 1.0, "x_max": 2.7, "y": 3.0}
+    candidates = {"t1": (0.05, 0.15, 0.3), "t2": (0.2, 0.3, 0.4), "c1": (0.8, 1.2, 2.0), "c2": (1.0, 1.5),
+                  "x_max": (1.8, 2.7), "y": (1.0, 2.0, 3.0, 5.0)}
+    objective, calls = _peaked(target)
+    result = coordinate_search(objective, START, candidates, rounds=3, is_valid=valid_constants)
+    assert result.best == target
+    assert result.score == 0.0
+    # memoised: no parameter set is scored twice
+    keys = [tuple(sorted(c.items())) for c in calls]
+    assert len(keys) == len(set(keys))
+    assert result.history[0] == (START, objective(START))
+
+
+def test_ties_keep_the_start_and_invalid_candidates_are_never_scored():
+    objective, calls = _peaked({})  # flat: every candidate ties
+    result = coordinate_search(objective, START, {"t1": (0.5, 0.05), "c1": (0.9,)}, is_valid=valid_constants)
+    assert result.best == START
+    assert all(c["t1"] <= c["t2"] for c in calls)  # t1 = 0.5 > t2 = 0.3 is invalid
+    assert {c["t1"] for c in calls} == {0.15, 0.05}
+
+
+def test_coordinate_search_improves_one_axis_at_a_time():
+    # best c1 depends on y: with y = 1, c1 = 1 is best; with y = 3, c1 = 3.  Starting at y = 1,
+    # start (c1 2, y 1) scores -9; round 1 picks c1 = 1 (-8) then y = 3 (-4); round 2 moves c1 to 3 (0).
+    def objective(p):
+        return -(p["c1"] - p["y"]) ** 2 - 2 * (p["y"] - 3) ** 2
+    start = {**START, "c1": 2.0, "y": 1.0}
+    one = coordinate_search(objective, start, {"c1": (1.0, 3.0), "y": (1.0, 3.0)}, rounds=1)
+    two = coordinate_search(objective, start, {"c1": (1.0, 3.0), "y": (1.0, 3.0)}, rounds=2)
+    assert (one.best["c1"], one.best["y"]) == (1.0, 3.0)
+    assert (two.best["c1"], two.best["y"]) == (3.0, 3.0)
+    assert one.score == -4.0 and two.score == 0.0
+
+
+def test_nan_scores_never_win():
+    def objective(p):
+        return math.nan if p["c1"] == 2.0 else -abs(p["c1"] - 2.0)
+    result = coordinate_search(objective, START, {"c1": (2.0, 1.5)})
+    assert result.best["c1"] == 1.5
+
+
+def test_threshold_candidates_follow_the_observed_s():
+    s = np.linspace(2.0, 12.0, 101)  # an encoder whose S never reaches the paper's 0.15 / 0.3 scale
+    grid = candidate_grid(s, START)
+    for q in (2.0 + 10 * 0.1, 2.0 + 10 * 0.5, 2.0 + 10 * 0.9):
+        assert any(abs(v - q) < 1e-6 for v in grid["t1"])
+    assert 0.15 in grid["t1"] and 0.3 in grid["t2"]
+    assert grid["y"][0] == 1.0
+
+
+def test_written_yaml_is_a_fusion_config(tmp_path):
+    calibrated = FusionConfig(s_mode="per_channel", t1=0.01, t2=0.02, c1=1.0, c2=1.8, x_max=2.2, y=3.0)
+    result = CalibrationResult(calibrated, SearchResult({}, 0.5, [({}, 0.4)]), {"paper": 0.4, "calibrated": 0.5},
+                               {"paper": {"all": {"ap": float("nan")}}}, {"n": 3})
+    path = write_calibration(result, tmp_path / "calib.yaml")
+    loaded = FusionConfig.from_yaml(path)
+    assert loaded == calibrated
+    assert "null" in path.read_text()  # NaN written as null, not .nan
