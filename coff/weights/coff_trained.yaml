@@ -42,11 +42,11 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 1200
-  lr: 0.002
+  steps: 1000
+  lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
-  pct_start: 0.4
+  pct_start: 0.1
   grad_clip: 10.0
   seed: 0
   augment: true
