@@ -111,8 +111,9 @@ def test_killed_sender_receiver_goes_on_lossy_within_tolerance(world):
                  log=recv_log)
     keep = _node(world, "sender", steady, port, "--frames", "3", log=world["base"] / "send_steady.log")  # default sparse16
     doomed_log = world["base"] / "send_doomed.log"
-    # one frame per 3 s: it is surely between frames when the receiver has finished frame 0
-    kill = _node(world, "sender", doomed, port, "--frames", "3", "--rate", "0.33", log=doomed_log)
+    # one frame per 20 s: it is surely between frames when the receiver has finished frame 0, even on a
+    # loaded machine (at 3 s a busy CI box let frame 1 slip out before the kill)
+    kill = _node(world, "sender", doomed, port, "--frames", "3", "--rate", "0.05", log=doomed_log)
     stats_path, deadline = out / "stats.jsonl", time.monotonic() + 180
     while not (stats_path.is_file() and stats_path.read_text().count("\n") >= 1) and time.monotonic() < deadline:
         time.sleep(0.05)
