@@ -555,7 +555,9 @@ def s_values(records: Sequence[FrameRecord], variant: str, key: str) -> np.ndarr
 def s_distribution(records: Sequence[FrameRecord], run: ExperimentRun, fusion_cfg: FusionConfig) -> dict:
     """Distribution of S and X under both readings of S, and which branch of X it falls in."""
     out = {}
-    for variant in [v for v in run.variants if v.method == "coff" and v.group in ("main", "s_mode")]:
+    # The shipped (maxout-trained) weights only: the CoFF-trained variant has its own feature scale.
+    for variant in [v for v in run.variants if v.method == "coff" and v.group in ("main", "s_mode")
+                    and v.weights == "default"]:
         s = s_values(records, variant.name, "s")
         if len(s) == 0:
             continue

@@ -160,6 +160,15 @@ def _record(kind, gt, dets: dict) -> ex.FrameRecord:
     return r
 
 
+def test_s_distribution_comes_from_the_shipped_weights_only(detector):
+    frames = [synthetic_frame("intersection_0_000", "000068", 1)]
+    cfg, fusion_cfg = ex.EvalConfig(sensitivity=False, senders_study=False), FusionConfig()
+    run = ex.run_experiments(detector, frames, fusion_cfg, cfg, trained_detector=detector, progress=False)
+    assert "coff_trained" in run.records[0].detections
+    sd = ex.s_distribution(run.records, run, fusion_cfg)
+    assert sd["mean_l2"]["variant"] == "coff" and sd["per_channel"]["variant"] == "coff_per_channel"
+
+
 def test_improvement_and_range_on_hand_built_records():
     near = [_car(10, 0), _car(12, 5)]
     far = [_car(30, 0), _car(45, 3)]
