@@ -6,7 +6,6 @@ Fusion happens between :meth:`CooperativeDetector.encode_batch` and
 from __future__ import annotations
 
 import hashlib
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ from torch import Tensor, nn
 
 from coff.data.types import Detections
 from coff.model.backbone import BEVBackbone
-from coff.model.config import DEFAULT_CONFIG_PATH, ModelConfig
+from coff.model.config import ModelConfig
 from coff.model.encoder import PillarEncoder
 from coff.model.head import AnchorHead, HeadOutput
 from coff.model.voxelize import PillarVoxelizer
@@ -98,19 +97,10 @@ def resolve_weights(path_or_name: str | Path) -> tuple[Path, Path]:
 
 
 def load_detector(path_or_name: str | Path = "default", device: str | torch.device = "cpu") -> CooperativeDetector:
-    """Shipped weights by name ("default" = coff/weights/default.*) or a checkpoint; eval mode.
-
-    Before the default weights are shipped, "default" warns and returns a detector with seed-0
-    random weights built from coff/configs/default.yaml, so the pipeline runs end to end.
-    """
+    """Shipped weights by name ("default" = coff/weights/default.*) or a checkpoint; eval mode."""
     from safetensors.torch import load_file
 
     weights, config = resolve_weights(path_or_name)
-    if str(path_or_name) == "default" and not weights.is_file():
-        warnings.warn(f"shipped weights {weights} not found: using a randomly initialised detector (seed 0)")
-        torch.manual_seed(0)
-        detector = CooperativeDetector(ModelConfig.from_yaml(DEFAULT_CONFIG_PATH))
-        return detector.to(device).eval()
     if not weights.is_file():
         raise FileNotFoundError(f"detector weights not found: {weights} (from {path_or_name!r})")
     if not config.is_file():

@@ -150,3 +150,12 @@ def test_config_yaml_round_trip_and_unknown_key(tmp_path):
     (tmp_path / "bad2.yaml").write_text("train:\n  lr: 0.1\n  epoch: 3\n")
     with pytest.raises(DataError, match=r"train.epoch"):
         load_config(tmp_path / "bad2.yaml")
+
+
+def test_load_detector_ships_default_weights_and_refuses_missing(tmp_path):
+    from coff.model.detector import load_detector
+
+    detector = load_detector("default")
+    assert detector.weights_version != "init" and not detector.training
+    with pytest.raises(FileNotFoundError, match="weights not found"):
+        load_detector(tmp_path / "absent.safetensors")
