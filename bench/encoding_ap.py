@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 
 import numpy as np
 import torch
@@ -71,7 +70,7 @@ def main(argv=None) -> int:
                     frames[(method, encoding)].append(FrameEval.from_detections(det, gt))
     print(f"{n} frames of {args.data}/{args.split}; AP@0.5 (BEV) over all scores; zstd; budget "
           f"{BUDGET_BYTES / 1e3:.1f} kB per message")
-    print(f"| encoding | mean kB/msg | max kB/msg | fits 2.7 Mbit | " + " | ".join(
+    print("| encoding | mean kB/msg | max kB/msg | fits 2.7 Mbit | " + " | ".join(
         f"{m} AP | Δ vs dense32 (pts)" for m in methods) + " |")
     print("|---" * (4 + 2 * len(methods)) + "|")
     ref = {m: evaluate(frames[(m, "dense32")])["all"]["ap"] for m in methods}

@@ -10,7 +10,6 @@ Senders run one after another here (2 shared cores), each sender's encode is tim
 from __future__ import annotations
 
 import argparse
-import queue
 import time
 import warnings
 

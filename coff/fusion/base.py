@@ -31,14 +31,16 @@ class FusionInfo:
 
 
 class FeatureFusion(Protocol):
-    """The interface of ego / fcooper / coff (structural: any object with these methods)."""
+    """The interface of ego / fcooper / coff; a strategy implements ``fuse_with_info`` only."""
 
     name: str
 
-    def fuse(self, receiver: Tensor, senders: Sequence[Tensor], masks: Sequence[Tensor]) -> Tensor: ...
-
     def fuse_with_info(self, receiver: Tensor, senders: Sequence[Tensor],
                        masks: Sequence[Tensor]) -> tuple[Tensor, list[FusionInfo]]: ...
+
+    def fuse(self, receiver: Tensor, senders: Sequence[Tensor], masks: Sequence[Tensor]) -> Tensor:
+        """(C, H, W) fused map, without the diagnostics."""
+        return self.fuse_with_info(receiver, senders, masks)[0]
 
 
 def check_fusion_inputs(receiver: Tensor, senders: Sequence[Tensor], masks: Sequence[Tensor]) -> None:

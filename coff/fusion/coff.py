@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from coff.fusion.base import FusionInfo, check_fusion_inputs
+from coff.fusion.base import FeatureFusion, FusionInfo, check_fusion_inputs
 from coff.fusion.config import FusionConfig
 from coff.fusion.maxout import masked_max
 
@@ -45,7 +45,7 @@ def enhancement_x(s: Tensor, overlap_fraction: float, cfg: FusionConfig) -> Tens
                        torch.where(s < cfg.t2, ratio_term + cfg.c2, torch.full_like(s, cfg.x_max)))
 
 
-class CoFFFusion:
+class CoFFFusion(FeatureFusion):
     """CoFF fusion with Y = ``cfg.y`` (``coff``) or Y = 1 (``coff_noenh``, enhance=False)."""
 
     def __init__(self, cfg: FusionConfig | None = None, enhance: bool = True):
@@ -81,6 +81,3 @@ class CoFFFusion:
             return fused * self.y, infos
         return fused.mul_(self.y), infos  # fused is a fresh tensor: scale it without another copy
 
-    def fuse(self, receiver: Tensor, senders: Sequence[Tensor], masks: Sequence[Tensor]) -> Tensor:
-        """(C, H, W) fused map."""
-        return self.fuse_with_info(receiver, senders, masks)[0]

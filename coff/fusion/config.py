@@ -1,12 +1,12 @@
 """FusionConfig: every constant of the fusion strategies, loadable from YAML."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import yaml
 
-from coff.data.errors import DataError
+from coff.data.errors import DataError, build_dataclass
 
 S_MODES = ("per_channel", "mean_l2")
 
@@ -43,14 +43,7 @@ class FusionConfig:
     @classmethod
     def from_dict(cls, values: dict, source: str = "<dict>") -> "FusionConfig":
         """Build from a mapping; unknown keys raise DataError naming the source and key."""
-        known = {f.name for f in fields(cls)}
-        for key in values:
-            if key not in known:
-                raise DataError(source, key, f"unknown FusionConfig key (known: {sorted(known)})")
-        try:
-            return cls(**values)
-        except (TypeError, ValueError) as err:
-            raise DataError(source, None, str(err)) from err
+        return build_dataclass(cls, values, source)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "FusionConfig":

@@ -6,7 +6,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from coff.fusion.base import FusionInfo, check_fusion_inputs, overlap_info
+from coff.fusion.base import FeatureFusion, FusionInfo, check_fusion_inputs, overlap_info
 
 
 def masked_max(receiver: Tensor, candidates: Sequence[Tensor], masks: Sequence[Tensor]) -> Tensor:
@@ -21,14 +21,11 @@ def masked_max(receiver: Tensor, candidates: Sequence[Tensor], masks: Sequence[T
     return fused
 
 
-class FCooperFusion:
+class FCooperFusion(FeatureFusion):
     """F-Cooper: F = max(F_receiver, F_sender_1, ...) inside each sender's overlap."""
 
     name = "fcooper"
 
-    def fuse(self, receiver: Tensor, senders: Sequence[Tensor], masks: Sequence[Tensor]) -> Tensor:
-        """(C, H, W) fused map."""
-        return self.fuse_with_info(receiver, senders, masks)[0]
 
     def fuse_with_info(self, receiver: Tensor, senders: Sequence[Tensor],
                        masks: Sequence[Tensor]) -> tuple[Tensor, list[FusionInfo]]:

@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from coff.data.errors import DataError
+from coff.data.errors import DataError, build_dataclass
 from coff.geometry.grid import BEVGrid
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
@@ -154,16 +154,9 @@ def save_config(path: str | Path, model_cfg: ModelConfig, train_cfg: TrainConfig
 
 
 def _build(cls, data: dict, path, section: str):
-    if not isinstance(data, dict):
-        raise DataError(path, section, f"expected a mapping, got {type(data).__name__}")
-    known = {f.name for f in dataclasses.fields(cls) if f.init}
-    for key in data:
-        if key not in known:
-            raise DataError(path, f"{section}.{key}", "unknown key")
-    try:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
-    except (TypeError, ValueError) as err:
-        raise DataError(path, section, str(err)) from err
+    if isinstance(data, dict):  # YAML lists -> the tuples the frozen configs hold
+        data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    return build_dataclass(cls, data, path, section)
 
 
 def _read_yaml(path) -> dict:

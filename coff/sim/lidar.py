@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from coff.data.errors import DataError
+from coff.data.errors import DataError, build_dataclass
 
 LIDAR_DIR = Path(__file__).with_name("lidars")
 BUILTIN_LIDARS = ("vlp16", "hdl32", "hdl64")
@@ -68,14 +68,7 @@ class LidarModel:
         for key in ("name", "elevation_blocks", "azimuth_step_deg"):
             if key not in raw:
                 raise DataError(path, key, "missing required field")
-        known = {f for f in cls.__dataclass_fields__ if cls.__dataclass_fields__[f].init}
-        unknown = set(raw) - known
-        if unknown:
-            raise DataError(path, sorted(unknown)[0], f"unknown field (known: {sorted(known)})")
-        try:
-            return cls(**raw)
-        except (TypeError, ValueError) as err:
-            raise DataError(path, None, str(err)) from err
+        return build_dataclass(cls, raw, path)
 
     @classmethod
     def load(cls, name_or_path: str | Path) -> "LidarModel":

@@ -14,7 +14,7 @@ from typing import Iterator
 import numpy as np
 import yaml
 
-from coff.data.errors import DataError
+from coff.data.errors import DataError, build_dataclass
 from coff.data.types import AgentObservation, CoopFrame, GroundTruth
 from coff.geometry.conventions import FRAME_RATE_HZ
 from coff.geometry.transforms import pose_to_matrix
@@ -80,14 +80,7 @@ class SimConfig:
             raise DataError(path, None, f"cannot read simulator config: {err}") from err
         if not isinstance(raw, dict):
             raise DataError(path, None, "simulator config must be a mapping")
-        known = {f.name for f in dataclasses.fields(cls) if f.init}
-        for key in raw:
-            if key not in known:
-                raise DataError(path, key, f"unknown field (known: {sorted(known)})")
-        try:
-            return cls(**{**raw, **overrides})
-        except (TypeError, ValueError) as err:
-            raise DataError(path, None, str(err)) from err
+        return build_dataclass(cls, {**raw, **overrides}, path)
 
     def settings(self) -> dict:
         """What data_protocol.yaml records about how the scenario was made."""
