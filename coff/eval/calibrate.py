@@ -132,8 +132,8 @@ def cache_frames(detector, frames: Iterable[CoopFrame], fusion_cfg: FusionConfig
     grid = detector.cfg.grid
     for frame in tqdm(frames, total=n_frames, desc="encode", disable=not progress, unit="frame"):
         senders = selected_senders(frame, fusion_cfg)
-        encoded = encode_frame(detector, frame, senders)
-        maps = encoded.maps.detach()
+        encoded = encode_frame(detector, frame, senders, fusion_cfg)
+        maps = encoded.fusion_inputs().detach()
         flat = maps.reshape(maps.shape[0], maps.shape[1], -1)  # (1 + K, C, H*W)
         cells = [torch.nonzero(m.abs().amax(dim=0) > 0).flatten() for m in flat]
         gt_boxes, gt_stats = counted_gt(frame, grid, cfg)

@@ -25,12 +25,12 @@ from coff.data.types import CoopFrame, Detections
 from coff.eval import bandwidth, metrics
 from coff.fusion.config import FusionConfig
 from coff.fusion.late import late_fusion
-from coff.fusion.pipeline import MAP_METHODS, METHODS, build_fusion, detect_frame, select_senders
-from coff.fusion.warp import warp_batch
+from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, receiver_grid_views,
+                                  select_senders, sender_clouds)
 from coff.geometry.boxes import points_in_boxes, transform_boxes
 from coff.geometry.conventions import NEAR_FAR_SPLIT_M
 from coff.geometry.grid import BEVGrid
-from coff.geometry.transforms import sender_to_receiver
+from coff.geometry.transforms import sender_to_receiver, yaw_of
 
 KINDS = ("multilane", "intersection", "parking")  # the paper's three table rows
 PAPER_LIDAR = {"multilane": "hdl64", "intersection": "vlp16", "parking": "vlp16"}
@@ -102,6 +102,7 @@ class FrameRecord:
     detections: dict[str, Detections] = field(default_factory=dict)  # variant name -> receiver frame
     infos: dict[str, list] = field(default_factory=dict)  # variant name -> per-sender fusion infos
     payload_bytes: dict[str, int] = field(default_factory=dict)  # payload kind -> bytes this frame
+    sender_yaw_deg: list[float] = field(default_factory=list)  # each used sender's heading relative to the receiver
 
 
 @dataclass
@@ -216,28 +217,41 @@ def _device_of(detector) -> torch.device:
 class EncodedFrame:
     """One detector's maps of one frame: receiver first, then the selected senders in order."""
 
-    maps: torch.Tensor  # (1 + K, C, H, W)
+    maps: torch.Tensor  # (1 + K, C, H, W), each agent in its own frame (late fusion decodes these)
     transforms: list[np.ndarray]  # K sender->receiver 4x4
+    fusion: FusionConfig  # its align / resample decide how senders reach the receiver grid
+    aligned: torch.Tensor | None = None  # (K, C, H, W) senders encoded from aligned points (align: points)
     agent_detections: list[Detections] | None = None  # each agent's own detections (own frame)
     warped: torch.Tensor | None = None  # (K, C, H, W) sender maps in the receiver grid
     masks: torch.Tensor | None = None  # (K, H, W) overlap masks
 
+    def fusion_inputs(self) -> torch.Tensor:
+        """(1 + K, C, H, W): the receiver's map and the sender maps as :func:`fuse_maps` takes them."""
+        if self.fusion.align == "points" and self.aligned is not None:
+            return torch.cat([self.maps[:1], self.aligned])
+        return self.maps
+
     def warp(self, grid: BEVGrid) -> tuple[torch.Tensor, torch.Tensor]:
-        """Warp the senders once per frame; every fusion variant reuses the result."""
+        """Senders in the receiver grid, once per frame; every fusion variant reuses the result."""
         if self.warped is None:
-            self.warped, self.masks = warp_batch(self.maps[1:], self.transforms, grid)  # (K, C, H, W), (K, H, W)
+            self.warped, self.masks = receiver_grid_views(self.fusion_inputs()[1:], self.transforms, grid,
+                                                          self.fusion)
         return self.warped, self.masks
 
 
-def encode_frame(detector, frame: CoopFrame, senders: Sequence[int]) -> EncodedFrame:
-    """Encode the receiver and the selected senders in one batch."""
+def encode_frame(detector, frame: CoopFrame, senders: Sequence[int], fusion_cfg: FusionConfig) -> EncodedFrame:
+    """Encode the receiver and the selected senders in one batch (and aligned senders if asked)."""
     device = _device_of(detector)
     agents = [frame.agents[0]] + [frame.agents[i] for i in senders]
-    points = [torch.from_numpy(a.points).to(device) for a in agents]
-    with torch.no_grad():
-        maps = detector.encode_batch(points)  # (1 + K, C, H, W)
     transforms = [sender_to_receiver(a.pose, frame.receiver.pose) for a in agents[1:]]
-    return EncodedFrame(maps, transforms)
+    as_tensors = lambda clouds: [torch.from_numpy(np.ascontiguousarray(c, dtype=np.float32)).to(device) for c in clouds]
+    with torch.no_grad():
+        maps = detector.encode_batch(as_tensors([a.points for a in agents]))  # (1 + K, C, H, W)
+        aligned = None
+        if fusion_cfg.align == "points" and len(agents) > 1:
+            aligned = detector.encode_batch(as_tensors(
+                sender_clouds(agents[1:], transforms, detector.cfg.grid, fusion_cfg)))  # (K, C, H, W)
+    return EncodedFrame(maps, transforms, fusion_cfg, aligned)
 
 
 HEAD_BATCH = 4  # fused maps run through the head together (about 2x faster than one by one on CPU)
@@ -351,7 +365,7 @@ def process_frame(detectors: dict, frame: CoopFrame, variants: Sequence[Variant]
     gt_boxes, gt_stats = counted_gt(frame, grid, cfg)
     kind = scenario_kind(frame.scenario)
     record = FrameRecord(frame.scenario, kind, lidar, frame.timestamp, len(senders), gt_boxes, gt_stats)
-    encoded = {key: encode_frame(det, frame, senders) for key, det in detectors.items()}
+    encoded = {key: encode_frame(det, frame, senders, fusion_cfg) for key, det in detectors.items()}
     for weights, detector in detectors.items():
         todo = [v for v in variants if v.weights == weights
                 and (v.n_senders is None or v.n_senders <= len(senders))]
@@ -364,6 +378,7 @@ def process_frame(detectors: dict, frame: CoopFrame, variants: Sequence[Variant]
     if enc.agent_detections is None:
         enc.agent_detections = _decode(detectors["default"], enc.maps, fusion_cfg, cfg.cache_score_threshold)
     record.payload_bytes = payload_bytes(frame, senders, enc, grid)
+    record.sender_yaw_deg = [float(np.degrees(yaw_of(T))) for T in enc.transforms]
     return record, encoded, senders
 
 

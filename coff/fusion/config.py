@@ -9,6 +9,8 @@ import yaml
 from coff.data.errors import DataError, build_dataclass
 
 S_MODES = ("per_channel", "mean_l2")
+ALIGNMENTS = ("features", "points")
+RESAMPLING = ("bilinear", "nearest")
 
 
 @dataclass
@@ -25,6 +27,11 @@ class FusionConfig:
     c2: float = 1.5  # X = S / (A_o/A) + c2 when t1 <= S < t2
     x_max: float = 1.8  # X when S >= t2
     y: float = 2.0  # Y, multiplies the whole fused map (coff_noenh uses 1)
+    # How a sender's view reaches the receiver grid (docs/fusion.md, "Alignment"): "features" warps the
+    # map the sender encoded in its own frame; "points" (OpenCOOD's way) has the sender move its points
+    # into the receiver frame and encode them there, so no map is rotated or resampled.
+    align: str = "features"
+    resample: str = "bilinear"  # how a warped map is sampled ("features" alignment only)
     max_senders: int = 3  # senders kept per frame, nearest first
     comm_range_m: float | None = None  # drop senders farther than this from the receiver (None: keep)
     nms_iou: float = 0.15  # rotated-NMS IoU for decoding and for late fusion
@@ -35,6 +42,10 @@ class FusionConfig:
             raise ValueError(f"FusionConfig.s_mode must be one of {S_MODES}, got {self.s_mode!r}")
         if not 0 <= self.t1 <= self.t2:
             raise ValueError(f"FusionConfig: need 0 <= t1 <= t2, got t1={self.t1}, t2={self.t2}")
+        if self.align not in ALIGNMENTS:
+            raise ValueError(f"FusionConfig.align must be one of {ALIGNMENTS}, got {self.align!r}")
+        if self.resample not in RESAMPLING:
+            raise ValueError(f"FusionConfig.resample must be one of {RESAMPLING}, got {self.resample!r}")
         if self.max_senders < 0:
             raise ValueError("FusionConfig.max_senders must be >= 0")
         if not 0 <= self.nms_iou <= 1:

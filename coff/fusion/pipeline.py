@@ -27,9 +27,9 @@ from coff.fusion.early import merge_points
 from coff.fusion.ego import EgoFusion
 from coff.fusion.late import late_fusion
 from coff.fusion.maxout import FCooperFusion
-from coff.fusion.warp import warp_batch
+from coff.fusion.warp import coverage_masks, warp_batch
 from coff.geometry.grid import BEVGrid
-from coff.geometry.transforms import sender_to_receiver
+from coff.geometry.transforms import sender_to_receiver, transform_points
 from coff.model.detector import load_detector
 
 METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff")
@@ -70,25 +70,54 @@ def sender_transforms(receiver: AgentObservation, senders: Sequence[AgentObserva
 
 def fuse_maps(receiver_map: Tensor, sender_maps: Sequence[Tensor], T_s2r: Sequence[np.ndarray], grid: BEVGrid,
               method: str, cfg: FusionConfig) -> tuple[Tensor, list[FusionInfo]]:
-    """Warp already-encoded sender maps (C, H, W) into the receiver grid and fuse -> ((C, H, W), infos).
+    """Bring sender maps (C, H, W) into the receiver grid and fuse -> ((C, H, W), infos).
 
-    This is what a V2V receiver node calls with the maps that arrived over the network.
+    With ``cfg.align == "features"`` the maps are in each sender's own frame and are warped; with
+    "points" they were encoded from aligned points (:func:`aligned_sender_points`) and only the
+    overlap masks come from ``T_s2r``.  This is what a V2V receiver node calls.
     """
     strategy = build_fusion(method, cfg)
     if len(sender_maps) != len(T_s2r):
         raise ValueError(f"{len(sender_maps)} sender maps but {len(T_s2r)} transforms")
     if method == "ego" or not sender_maps:
         return strategy.fuse_with_info(receiver_map, [], [])
-    warped, masks = warp_batch(torch.stack(list(sender_maps)), T_s2r, grid)  # (K, C, H, W), (K, H, W)
+    warped, masks = receiver_grid_views(torch.stack(list(sender_maps)), T_s2r, grid, cfg)
     return strategy.fuse_with_info(receiver_map, list(warped), list(masks))
+
+
+def receiver_grid_views(sender_maps: Tensor, T_s2r: Sequence[np.ndarray], grid: BEVGrid,
+                        cfg: FusionConfig) -> tuple[Tensor, Tensor]:
+    """(K, C, H, W) sender maps -> (maps in the receiver grid, zero outside the overlap; (K, H, W) masks)."""
+    if cfg.align == "points":
+        masks = torch.from_numpy(coverage_masks(T_s2r, grid)).to(sender_maps.device)  # (K, H, W)
+        return sender_maps * masks[:, None].to(sender_maps.dtype), masks
+    return warp_batch(sender_maps, T_s2r, grid, cfg.resample)
+
+
+def aligned_sender_points(points: np.ndarray, T_sender_to_receiver: np.ndarray, grid: BEVGrid) -> np.ndarray:
+    """``align: points``: the sender's points inside its own grid range, moved into the receiver frame.
+
+    The crop keeps what the sender covers the same under both alignments (its own range), so the
+    two differ only in where the encoder runs.
+    """
+    own = points[grid.contains(points[:, :2])]
+    return transform_points(own, T_sender_to_receiver)
+
+
+def sender_clouds(senders: Sequence[AgentObservation], transforms: Sequence[np.ndarray], grid: BEVGrid,
+                  cfg: FusionConfig) -> list[np.ndarray]:
+    """The clouds the senders encode: their own (``align: features``) or aligned (``align: points``)."""
+    if cfg.align == "points":
+        return [aligned_sender_points(s.points, T, grid) for s, T in zip(senders, transforms)]
+    return [s.points for s in senders]
 
 
 def _device_of(detector: torch.nn.Module) -> torch.device:
     return next(detector.parameters()).device
 
 
-def _points_tensors(agents: Sequence[AgentObservation], device) -> list[Tensor]:
-    return [torch.from_numpy(np.ascontiguousarray(a.points, dtype=np.float32)).to(device) for a in agents]
+def _points_tensors(clouds: Sequence[np.ndarray], device) -> list[Tensor]:
+    return [torch.from_numpy(np.ascontiguousarray(c, dtype=np.float32)).to(device) for c in clouds]
 
 
 def fuse_frame_with_info(detector, frame: CoopFrame, method: str,
@@ -102,7 +131,8 @@ def fuse_frame_with_info(detector, frame: CoopFrame, method: str,
     if method == "early":
         merged = merge_points(receiver.points, [s.points for s in senders], transforms)
         return detector.encode(torch.from_numpy(merged).to(device)), []  # (C, H, W)
-    maps = detector.encode_batch(_points_tensors([receiver] + senders, device))  # (1 + K, C, H, W)
+    clouds = [receiver.points] + sender_clouds(senders, transforms, detector.cfg.grid, cfg)
+    maps = detector.encode_batch(_points_tensors(clouds, device))  # (1 + K, C, H, W)
     return fuse_maps(maps[0], list(maps[1:]), transforms, detector.cfg.grid, method, cfg)
 
 
@@ -125,7 +155,8 @@ def detect_frame_with_info(detector, frame: CoopFrame, method: str, cfg: FusionC
         fused, infos = fuse_frame_with_info(detector, frame, method, cfg)
         return _decode(detector, fused[None], cfg, score_threshold)[0], infos
     receiver, senders = frame.receiver, select_senders(frame, cfg)
-    maps = detector.encode_batch(_points_tensors([receiver] + senders, _device_of(detector)))  # (1 + K, C, H, W)
+    clouds = [a.points for a in [receiver] + senders]  # every agent detects in its own frame
+    maps = detector.encode_batch(_points_tensors(clouds, _device_of(detector)))  # (1 + K, C, H, W)
     per_agent = _decode(detector, maps, cfg, score_threshold)  # each in its own sensor frame
     merged = late_fusion(per_agent[0], per_agent[1:], sender_transforms(receiver, senders),
                          detector.cfg.grid, nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes)

@@ -60,16 +60,26 @@ def _snap(coord: np.ndarray) -> np.ndarray:
     return np.where(np.abs(coord - nearest) < SNAP_CELLS, nearest, coord)
 
 
+def coverage_masks(transforms: Sequence[np.ndarray], grid: BEVGrid) -> np.ndarray:
+    """(B, H, W) bool: receiver cells whose centre lies inside each sender's grid range."""
+    masks = [_inside(*sender_pixel_coords(T, grid), grid) for T in transforms]
+    return np.stack(masks) if masks else np.zeros((0, *grid.map_shape), dtype=bool)
+
+
+def _inside(col: np.ndarray, row: np.ndarray, grid: BEVGrid) -> np.ndarray:
+    # A centre is inside the sender's range iff x_min <= x < x_max, i.e. -0.5 <= col < W - 0.5.
+    H, W = grid.map_shape
+    return (col >= -0.5) & (col < W - 0.5) & (row >= -0.5) & (row < H - 0.5)
+
+
 def _sampling_grid(transforms: Sequence[np.ndarray], grid: BEVGrid, padded_hw: tuple[int, int],
                    device) -> tuple[Tensor, Tensor]:
     """Normalised grid_sample grids (B, H, W, 2) for a padded map, and overlap masks (B, H, W)."""
-    H, W = grid.map_shape
     Hp, Wp = padded_hw
     coords, masks = [], []
     for T in transforms:
         col, row = sender_pixel_coords(T, grid)
-        # A centre is inside the sender's range iff x_min <= x < x_max, i.e. -0.5 <= col < W - 0.5.
-        masks.append((col >= -0.5) & (col < W - 0.5) & (row >= -0.5) & (row < H - 0.5))
+        masks.append(_inside(col, row, grid))
         # align_corners=False: pixel k of an n-wide input has its centre at (2k + 1) / n - 1.
         coords.append(np.stack([(2 * col + 1) / Wp - 1, (2 * row + 1) / Hp - 1], axis=-1))
     sample = torch.from_numpy(np.stack(coords)).to(device=device, dtype=torch.float32)
@@ -77,8 +87,12 @@ def _sampling_grid(transforms: Sequence[np.ndarray], grid: BEVGrid, padded_hw: t
     return sample, mask
 
 
-def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVGrid) -> tuple[Tensor, Tensor]:
+def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVGrid,
+               mode: str = "bilinear") -> tuple[Tensor, Tensor]:
     """Warp B sender maps (B, C, H, W) with their B sender->receiver transforms.
+
+    ``mode`` "bilinear" blends the four nearest sender cells; "nearest" copies one, so a sparse
+    map's non-zero values are moved, never smeared over empty neighbours.
 
     Returns the warped maps (B, C, H, W), zero outside each overlap, and the overlap masks
     (B, H, W) bool, both on the maps' device.  Differentiable with respect to the maps.
@@ -93,7 +107,7 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
     Hp, Wp = _next_pow2(H), _next_pow2(W)
     sample, mask = _sampling_grid(transforms, grid, (Hp, Wp), sender_maps.device)
     padded = F.pad(sender_maps, (0, Wp - W, 0, Hp - H))  # (B, C, Hp, Wp), zeros beyond the range
-    warped = F.grid_sample(padded, sample.to(sender_maps.dtype), mode="bilinear",
+    warped = F.grid_sample(padded, sample.to(sender_maps.dtype), mode=mode,
                            padding_mode="zeros", align_corners=False)  # (B, C, H, W)
     # Cells outside the overlap only see zero padding, but bilinear blending at the border may
     # leak a fraction of the edge cell; masking keeps "outside the overlap" exactly zero.
@@ -101,7 +115,8 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
     return warped, mask
 
 
-def warp_to_receiver(sender_map: Tensor, T_sender_to_receiver: np.ndarray, grid: BEVGrid) -> tuple[Tensor, Tensor]:
+def warp_to_receiver(sender_map: Tensor, T_sender_to_receiver: np.ndarray, grid: BEVGrid,
+                     mode: str = "bilinear") -> tuple[Tensor, Tensor]:
     """Warp one sender map (C, H, W) into the receiver grid -> (warped (C, H, W), overlap_mask (H, W))."""
-    warped, mask = warp_batch(sender_map[None], [T_sender_to_receiver], grid)
+    warped, mask = warp_batch(sender_map[None], [T_sender_to_receiver], grid, mode)
     return warped[0], mask[0]
