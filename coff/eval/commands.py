@@ -29,6 +29,17 @@ def add_commands(subparsers) -> None:
     p.add_argument("--device", default="auto")
     p.set_defaults(func=cmd_calibrate)
 
+    p = subparsers.add_parser("reproduce", help="simulate the >= 300-frame test set, evaluate both protocols, "
+                                                 "write the report with 95% intervals")
+    p.add_argument("--out", default=Path("report/reproduce"), type=Path)
+    p.add_argument("--data", type=Path, help="where the test set is simulated (default OUT/data)")
+    p.add_argument("--seed", type=int, default=7000, help="test-set seed (never used in training)")
+    p.add_argument("--scenarios-per-row", type=int, default=36, help="scenes per scenario kind (1-3 senders in turn)")
+    p.add_argument("--frames", type=int, default=3, help="frames per scene")
+    p.add_argument("--protocols", nargs="+", default=["per-method", "paper"], choices=("per-method", "paper"))
+    _common(p)
+    p.set_defaults(func=cmd_reproduce)
+
     p = subparsers.add_parser("demo", help="simulate a small test set, run every method, write the report")
     p.add_argument("--out", default=Path("report"), type=Path)
     p.add_argument("--data", type=Path, help="where the demo set is simulated (default OUT/data)")
@@ -40,9 +51,16 @@ def add_commands(subparsers) -> None:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--weights", default="default", help="shipped name or checkpoint (maxout-trained)")
-    p.add_argument("--trained-weights", default="coff_trained",
-                   help="CoFF-trained weights for the coff_trained column ('none' to skip)")
+    p.add_argument("--protocol", choices=("per-method", "paper"), default="per-method",
+                   help="per-method: each method on weights trained with its own fusion (coff/weights/<method>); "
+                        "paper: one extractor (--weights) for every method")
+    p.add_argument("--weights-dir", type=Path,
+                   help="per-method: folder holding <method>/ run folders or <method>.safetensors (default: shipped)")
+    p.add_argument("--weights", default="fcooper", help="paper protocol: the one extractor (shipped name or checkpoint)")
+    p.add_argument("--trained-weights", default="coff",
+                   help="paper protocol: CoFF-trained weights for the coff_trained column ('none' to skip)")
+    p.add_argument("--align", choices=("features", "points"),
+                   help="force the sender alignment (default: what each detector was trained with)")
     p.add_argument("--fusion-config", type=Path, help="FusionConfig YAML (e.g. from coff calibrate)")
     p.add_argument("--min-points", type=int, default=1, help="GT needs >= this many points in any agent (0: all cars)")
     p.add_argument("--iou", choices=("bev", "3d"), default="bev")
@@ -62,12 +80,13 @@ def _configs(args):
     return fusion_cfg, cfg
 
 
-def _evaluate(args, data: Path, split: str) -> dict:
+def _evaluate(args, data: Path, split: str, out: Path | None = None) -> dict:
     from coff.eval.report import evaluate_split, main_table
 
     fusion_cfg, cfg = _configs(args)
-    summary, paths = evaluate_split(data, split, args.weights, args.out, args.trained_weights, fusion_cfg, cfg,
-                                    args.device, args.max_frames)
+    summary, paths = evaluate_split(data, split, args.weights, out or args.out, args.trained_weights, fusion_cfg, cfg,
+                                    args.device, args.max_frames, protocol=args.protocol,
+                                    weights_dir=args.weights_dir, align=args.align)
     print(main_table(summary))
     print(f"wrote {paths['metrics']} and {paths['report']} ({len(paths) - 2} figures)")
     return summary
@@ -107,4 +126,20 @@ def cmd_demo(args) -> int:
     make_demo_data(data, "test", args.seed, args.scenarios_per_row, args.frames)
     _evaluate(args, data, "test")
     print(f"demo finished in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from coff.eval.experiments import make_demo_data
+    from coff.eval.reproduce import write_reproduce_report
+
+    start = time.perf_counter()
+    data = args.data or args.out / "data"
+    make_demo_data(data, "test", args.seed, args.scenarios_per_row, args.frames)
+    summaries = {}
+    for protocol in args.protocols:
+        args.protocol = protocol
+        summaries[protocol] = _evaluate(args, data, "test", args.out / protocol)
+    path = write_reproduce_report(summaries, args.out)
+    print(f"wrote {path}; reproduce finished in {time.perf_counter() - start:.0f} s")
     return 0

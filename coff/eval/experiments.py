@@ -58,6 +58,8 @@ class EvalConfig:
     x_scales: tuple[float, ...] = (0.5, 1.5)  # each X constant multiplied by these, one at a time
     showcase_per_kind: int = 1  # frames per scenario kind drawn as BEV panels and heatmaps
     range_bin_m: float = 5.0  # width of the by-distance bins
+    bootstrap: int = 1000  # frame resamples for the 95 % intervals (coff.eval.stats); 0 = no intervals
+    bootstrap_seed: int = 0
     bins: dict[str, tuple[float, float]] = field(init=False)  # {"near": (0, 20), "far": (20, inf)}
 
     def __post_init__(self):
@@ -83,9 +85,45 @@ class Variant:
     method: str
     fusion: FusionConfig
     n_senders: int | None = None  # None: every selected sender (up to fusion.max_senders)
-    weights: str = "default"  # "default" or "trained"
+    weights: str = "default"  # key of the WeightSet detector that runs it
     group: str = "main"  # main | senders | y | x | s_mode
     label: str = ""  # what is varied, for the report
+
+
+@dataclass
+class WeightSet:
+    """The detectors of one evaluation protocol and which of them runs each method.
+
+    ``paper``: one extractor (trained once, with maxout) runs every method, fusion applied at
+    inference.  ``per-method``: each method runs on weights trained with its own fusion in the
+    loop (late fusion on the ego weights).  ``align`` is each detector's sender alignment.
+    """
+
+    detectors: dict[str, object]
+    method_key: dict[str, str]  # method -> detector key
+    align: dict[str, str] = field(default_factory=dict)  # detector key -> "features" | "points"
+    protocol: str = "paper"
+
+    def key(self, method: str) -> str:
+        return self.method_key.get(method, self.method_key["fcooper"])
+
+    def fusion_for(self, key: str, fusion_cfg: FusionConfig) -> FusionConfig:
+        return dataclasses.replace(fusion_cfg, align=self.align.get(key, fusion_cfg.align))
+
+    @property
+    def grid(self) -> BEVGrid:
+        return next(iter(self.detectors.values())).cfg.grid
+
+
+def paper_weights(detector, trained_detector=None, align: str | None = None) -> WeightSet:
+    """One detector for every method (+ the optional CoFF-trained column)."""
+    detectors = {"default": detector.eval()}
+    method_key = {m: "default" for m in METHODS}
+    if trained_detector is not None:
+        detectors["trained"] = trained_detector.eval()
+        method_key[TRAINED] = "trained"
+    aligns = {k: align for k in detectors} if align else {}
+    return WeightSet(detectors, method_key, aligns, "paper")
 
 
 @dataclass
@@ -131,21 +169,25 @@ class ExperimentRun:
 
 # ----------------------------------------------------------------------------- variants
 
-def build_variants(fusion_cfg: FusionConfig, cfg: EvalConfig, trained: bool) -> list[Variant]:
-    """The six methods, CoFF on CoFF-trained weights, and every study's variant."""
-    variants = [Variant(m, m, fusion_cfg) for m in METHODS]
-    if trained:
-        variants.append(Variant(TRAINED, "coff", fusion_cfg, weights="trained", label="CoFF-trained weights"))
+def build_variants(fusion_cfg: FusionConfig, cfg: EvalConfig, weights: WeightSet) -> list[Variant]:
+    """The six methods (+ CoFF-trained in the paper protocol) and every study's variant."""
+    def variant(name, method, fusion, **kw) -> Variant:
+        key = kw.pop("key", weights.key(method))
+        return Variant(name, method, weights.fusion_for(key, fusion), weights=key, **kw)
+
+    variants = [variant(m, m, fusion_cfg) for m in METHODS]
+    if TRAINED in weights.method_key:
+        variants.append(variant(TRAINED, "coff", fusion_cfg, key=weights.key(TRAINED), label="CoFF-trained weights"))
     other_mode = "per_channel" if fusion_cfg.s_mode == "mean_l2" else "mean_l2"
-    variants.append(Variant(f"coff_{other_mode}", "coff", dataclasses.replace(fusion_cfg, s_mode=other_mode),
+    variants.append(variant(f"coff_{other_mode}", "coff", dataclasses.replace(fusion_cfg, s_mode=other_mode),
                             group="s_mode", label=f"s_mode={other_mode}"))
     if cfg.senders_study:
         for n in range(1, max(fusion_cfg.max_senders, 1) + 1):
             for m in ("fcooper", "coff"):
-                variants.append(Variant(f"{m}_s{n}", m, fusion_cfg, n_senders=n, group="senders", label=f"{n} sender(s)"))
+                variants.append(variant(f"{m}_s{n}", m, fusion_cfg, n_senders=n, group="senders", label=f"{n} sender(s)"))
     if cfg.sensitivity:
         for y in cfg.y_values:
-            variants.append(Variant(f"coff_y{y:g}", "coff", dataclasses.replace(fusion_cfg, y=y),
+            variants.append(variant(f"coff_y{y:g}", "coff", dataclasses.replace(fusion_cfg, y=y),
                                     group="y", label=f"Y={y:g}"))
         for name in X_PARAMS:
             for scale in cfg.x_scales:
@@ -154,7 +196,7 @@ def build_variants(fusion_cfg: FusionConfig, cfg: EvalConfig, trained: bool) -> 
                     varied = dataclasses.replace(fusion_cfg, **{name: value})
                 except ValueError:  # e.g. t1 > t2: not a valid rule, skip that point
                     continue
-                variants.append(Variant(f"coff_{name}x{scale:g}", "coff", varied, group="x",
+                variants.append(variant(f"coff_{name}x{scale:g}", "coff", varied, group="x",
                                         label=f"{name}={value:.3g} ({scale:g}x)"))
     return variants
 
@@ -322,15 +364,20 @@ def run_variants(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Seq
     return out
 
 
-def payload_bytes(frame: CoopFrame, senders: Sequence[int], encoded: EncodedFrame, grid: BEVGrid) -> dict[str, int]:
-    """Bytes the receiver gets this frame, per payload kind, summed over the senders used."""
+def payload_bytes(frame: CoopFrame, senders: Sequence[int], encoded: EncodedFrame, boxes_from: EncodedFrame,
+                  grid: BEVGrid) -> dict[str, int]:
+    """Bytes the receiver gets this frame, per payload kind, summed over the senders used.
+
+    Maps are measured on ``encoded`` (the F-Cooper weights' sender maps, as sent), boxes on
+    ``boxes_from`` (the late-fusion weights' per-agent detections).
+    """
     out = {"early": sum(bandwidth.raw_points_bytes(len(frame.agents[i].points)) for i in senders)}
-    for sender_map in encoded.maps[1:]:
+    for sender_map in encoded.fusion_inputs()[1:]:
         for name, size in bandwidth.map_payloads(sender_map, grid).items():
             out[name] = out.get(name, 0) + size
     for name in ("dense32", "dense16", "sparse16", "sparse32"):
         out.setdefault(name, 0)
-    dets = encoded.agent_detections[1:] if encoded.agent_detections is not None else []
+    dets = boxes_from.agent_detections[1:] if boxes_from.agent_detections is not None else []
     out["late"] = sum(bandwidth.boxes_bytes(len(d)) for d in dets)
     out["n_senders"] = len(senders)
     return out
@@ -357,27 +404,32 @@ def _showcase(detector, frame: CoopFrame, kind: str, senders: Sequence[int], enc
                     heatmaps, masks.any(dim=0).cpu().numpy())
 
 
-def process_frame(detectors: dict, frame: CoopFrame, variants: Sequence[Variant], fusion_cfg: FusionConfig,
+def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Variant], fusion_cfg: FusionConfig,
                   cfg: EvalConfig, lidar: str = "") -> tuple[FrameRecord, dict[str, EncodedFrame], list[int]]:
     """Run every variant on one frame; returns its record, the encodings and the senders used."""
-    grid = detectors["default"].cfg.grid
+    detectors = weights.detectors
+    grid = weights.grid
     senders = selected_senders(frame, fusion_cfg)
     gt_boxes, gt_stats = counted_gt(frame, grid, cfg)
     kind = scenario_kind(frame.scenario)
     record = FrameRecord(frame.scenario, kind, lidar, frame.timestamp, len(senders), gt_boxes, gt_stats)
-    encoded = {key: encode_frame(det, frame, senders, fusion_cfg) for key, det in detectors.items()}
-    for weights, detector in detectors.items():
-        todo = [v for v in variants if v.weights == weights
+    # A detector that runs only early fusion never needs the agents' own maps.
+    needs_maps = {v.weights for v in variants if v.method != "early"}
+    encoded = {key: encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg)) if key in needs_maps else None
+               for key, det in detectors.items()}
+    for key, detector in detectors.items():
+        todo = [v for v in variants if v.weights == key
                 and (v.n_senders is None or v.n_senders <= len(senders))]
-        for name, (dets, infos) in run_variants(detector, encoded[weights], frame, senders, todo,
+        for name, (dets, infos) in run_variants(detector, encoded[key], frame, senders, todo,
                                                 cfg.cache_score_threshold).items():
             record.detections[name] = dets
             if infos:
                 record.infos[name] = [_info_dict(i) for i in infos]
-    enc = encoded["default"]
+    late_key = weights.key("late")  # its agents' own detections give the boxes' bytes
+    enc = encoded[late_key]
     if enc.agent_detections is None:
-        enc.agent_detections = _decode(detectors["default"], enc.maps, fusion_cfg, cfg.cache_score_threshold)
-    record.payload_bytes = payload_bytes(frame, senders, enc, grid)
+        enc.agent_detections = _decode(detectors[late_key], enc.maps, fusion_cfg, cfg.cache_score_threshold)
+    record.payload_bytes = payload_bytes(frame, senders, encoded[weights.key("fcooper")], enc, grid)
     record.sender_yaw_deg = [float(np.degrees(yaw_of(T))) for T in enc.transforms]
     return record, encoded, senders
 
@@ -395,30 +447,34 @@ def _info_dict(info) -> dict:
     return out
 
 
-def run_experiments(detector, frames: Iterable[CoopFrame], fusion_cfg: FusionConfig | None = None,
+def run_experiments(weights, frames: Iterable[CoopFrame], fusion_cfg: FusionConfig | None = None,
                     cfg: EvalConfig | None = None, trained_detector=None, lidar_of: dict[str, str] | None = None,
                     n_frames: int | None = None, progress: bool = True) -> ExperimentRun:
-    """One pass over ``frames``: every variant's detections cached per frame, plus showcases."""
+    """One pass over ``frames``: every variant's detections cached per frame, plus showcases.
+
+    ``weights`` is a :class:`WeightSet`, or one detector (the paper protocol, with
+    ``trained_detector`` as the optional CoFF-trained column).
+    """
     fusion_cfg = fusion_cfg or FusionConfig()
     cfg = cfg or EvalConfig()
-    detectors = {"default": detector.eval()}
+    if not isinstance(weights, WeightSet):
+        weights = paper_weights(weights, trained_detector)
     notes = []
-    if trained_detector is not None:
-        detectors["trained"] = trained_detector.eval()
-    else:
+    if weights.protocol == "paper" and TRAINED not in weights.method_key:
         notes.append("coff_trained: no CoFF-trained weights found, column skipped.")
-    variants = build_variants(fusion_cfg, cfg, trained_detector is not None)
+    variants = build_variants(fusion_cfg, cfg, weights)
     records, showcases, shown = [], [], {}
     start = time.perf_counter()
+    show_key = weights.key("fcooper")
     for frame in tqdm(frames, total=n_frames, desc="eval frames", disable=not progress, unit="frame"):
         scenario_lidar = (lidar_of or {}).get(frame.scenario, "")
-        record, encoded, senders = process_frame(detectors, frame, variants, fusion_cfg, cfg, scenario_lidar)
+        record, encoded, senders = process_frame(weights, frame, variants, fusion_cfg, cfg, scenario_lidar)
         records.append(record)
         if senders and shown.get(record.kind, 0) < cfg.showcase_per_kind:
-            showcases.append(_showcase(detectors["default"], frame, record.kind, senders, encoded["default"],
-                                       record, fusion_cfg, cfg.cache_score_threshold))
+            showcases.append(_showcase(weights.detectors[show_key], frame, record.kind, senders, encoded[show_key],
+                                       record, weights.fusion_for(show_key, fusion_cfg), cfg.cache_score_threshold))
             shown[record.kind] = shown.get(record.kind, 0) + 1
-    return ExperimentRun(records, variants, showcases, detector.cfg.grid, time.perf_counter() - start, notes)
+    return ExperimentRun(records, variants, showcases, weights.grid, time.perf_counter() - start, notes)
 
 
 # ----------------------------------------------------------------------------- numbers
@@ -570,9 +626,10 @@ def s_values(records: Sequence[FrameRecord], variant: str, key: str) -> np.ndarr
 def s_distribution(records: Sequence[FrameRecord], run: ExperimentRun, fusion_cfg: FusionConfig) -> dict:
     """Distribution of S and X under both readings of S, and which branch of X it falls in."""
     out = {}
-    # The shipped (maxout-trained) weights only: the CoFF-trained variant has its own feature scale.
+    # The weights that run `coff` only: the CoFF-trained column has its own feature scale.
+    coff_key = next(v.weights for v in run.variants if v.name == "coff")
     for variant in [v for v in run.variants if v.method == "coff" and v.group in ("main", "s_mode")
-                    and v.weights == "default"]:
+                    and v.weights == coff_key]:
         s = s_values(records, variant.name, "s")
         if len(s) == 0:
             continue
@@ -641,6 +698,10 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
     records = run.records
     main = [v.name for v in run.variants if v.group == "main"]
     methods = {name: by_scenario(records, name, cfg) for name in main}
+    from coff.eval import stats  # bootstrap intervals beside every ap / recall, paired AP differences
+
+    intervals = stats.summary_intervals(records, main, cfg)
+    methods = stats.with_intervals(methods, intervals["methods"])
     improvement = {}
     for scenario in SCENARIOS:
         for metric in ("recall", "precision", "ap"):
@@ -678,6 +739,7 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
                    "seconds": round(run.seconds, 1), "notes": run.notes},
         "counts": _protocol_block(records),
         "methods": methods,
+        "significance": intervals["significance"],
         "improvement_coff_over_fcooper_pct": improvement,
         "bandwidth_bytes": bw["per_method"],
         "bandwidth": bw,

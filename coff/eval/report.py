@@ -332,6 +332,21 @@ def _img(figs: dict, name: str, out: Path, alt: str) -> str:
     return f"![{alt}]({Path(figs[name]).relative_to(out).as_posix()})\n"
 
 
+def protocol_note(summary: dict) -> str:
+    """Which weights ran which method (both protocols), and the alignment each used."""
+    config = summary.get("config", {})
+    weights = config.get("weights")
+    if not isinstance(weights, dict):
+        return "Protocol: not recorded."
+    used = ", ".join(f"`{m}` on `{k}` ({weights[k]['align']} alignment, {weights[k]['split']} split)"
+                     for m, k in config.get("method_weights", {}).items() if k in weights)
+    if config.get("protocol") == "paper":
+        return ("Protocol `paper`: one extractor, trained once, runs every method; fusion is applied at inference. "
+                + used + ".")
+    return ("Protocol `per-method`: every method runs on weights trained with its own fusion in the loop "
+            "(late fusion on the ego weights). " + used + ".")
+
+
 def write_report(summary: dict, figs: dict[str, Path], out: Path) -> Path:
     """report.md: the tables and figures, in the order of the paper's experiment section."""
     out = Path(out)
@@ -362,12 +377,7 @@ def write_report(summary: dict, figs: dict[str, Path], out: Path) -> Path:
               "The paper's rows come from real data (KITTI HDL-64 and the T&J VLP-16 set); ours from the coff "
               "simulator with the same LiDAR models, so only the *pattern* (ordering of methods, near vs far, "
               "size of CoFF's gain) is comparable, not the absolute values.", ""]
-    if TRAINED in main:
-        lines += ["Both CoFF variants are in the tables: `coff` applies CoFF at inference on the maxout-trained "
-                  "weights, `coff_trained` runs CoFF on weights trained with CoFF in the loop.", ""]
-    else:
-        lines += ["Only the inference-time CoFF (`coff`, on the maxout-trained weights) is shown: no CoFF-trained "
-                  "weights were found, so the `coff_trained` column is skipped.", ""]
+    lines += [protocol_note(summary), ""]
 
     lines += ["## Per-frame improvement over single-vehicle detection", "",
               "Per frame and bin: (recall of the method − recall of ego) / recall of ego, in %. Frames where ego "
@@ -499,18 +509,6 @@ def write_outputs(run: ExperimentRun, summary: dict, cfg: EvalConfig, out: Path)
 
 # ----------------------------------------------------------------------------- entry points
 
-def load_trained(name: str | None, device: str):
-    """The CoFF-trained detector, or None (with the reason) when there is none."""
-    if not name or name == "none":
-        return None, "coff_trained: not requested."
-    from coff.model.detector import load_detector
-
-    try:
-        return load_detector(name, device=device), ""
-    except FileNotFoundError as err:
-        return None, f"coff_trained: no CoFF-trained weights ({err}); column skipped."
-
-
 def resolve_device(device: str) -> str:
     """'auto' -> 'cuda' when available, else 'cpu'."""
     import torch
@@ -518,16 +516,22 @@ def resolve_device(device: str) -> str:
     return ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
 
 
-def evaluate_split(data: Path, split: str = "test", weights: str = "default", out: Path = Path("report"),
-                   trained_weights: str | None = "coff_trained", fusion_cfg=None, cfg: EvalConfig | None = None,
-                   device: str = "auto", max_frames: int | None = None, progress: bool = True) -> tuple[dict, dict]:
-    """Load the weights, run every method on ``data/split``, write metrics.json, figures, report.md."""
+def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", out: Path = Path("report"),
+                   trained_weights: str | None = None, fusion_cfg=None, cfg: EvalConfig | None = None,
+                   device: str = "auto", max_frames: int | None = None, progress: bool = True,
+                   protocol: str = "per-method", weights_dir: Path | None = None,
+                   align: str | None = None) -> tuple[dict, dict]:
+    """Load the protocol's weights, run every method on ``data/split``, write metrics.json, figures, report.md.
+
+    ``protocol`` "per-method": each method on its own weights (``weights_dir`` or the shipped ones);
+    "paper": ``weights`` for every method, ``trained_weights`` as the CoFF-trained column.
+    """
     import itertools
 
     from coff.data.opv2v import OPV2VDataset
     from coff.eval.experiments import dataset_frames, read_lidars, run_experiments, summarize
+    from coff.eval.protocols import load_weight_set
     from coff.fusion.config import FusionConfig
-    from coff.model.detector import load_detector
 
     device = resolve_device(device)
     cfg = cfg or EvalConfig()
@@ -535,16 +539,11 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "default", ou
     dataset = OPV2VDataset(data, split)
     if len(dataset) == 0:
         raise FileNotFoundError(f"no frames in {Path(data) / split}")
-    detector = load_detector(weights, device=device)
-    trained, note = load_trained(trained_weights, device)
+    weight_set, weights_context = load_weight_set(protocol, weights, trained_weights, weights_dir, device, align)
     n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
     frames = itertools.islice(dataset_frames(dataset), n)
-    run = run_experiments(detector, frames, fusion_cfg, cfg, trained, read_lidars(data, split, dataset.scenarios()),
+    run = run_experiments(weight_set, frames, fusion_cfg, cfg, lidar_of=read_lidars(data, split, dataset.scenarios()),
                           n_frames=n, progress=progress)
-    if note:
-        run.notes = [note] + [x for x in run.notes if not x.startswith("coff_trained")]
-    context = {"data": str(data), "split": split, "weights": str(weights), "model_id": detector.model_id,
-               "trained_weights": str(trained_weights) if trained is not None else None,
-               "trained_model_id": trained.model_id if trained is not None else None, "device": device}
+    context = {"data": str(data), "split": split, **weights_context, "device": device}
     summary = summarize(run, cfg, fusion_cfg, context)
     return summary, write_outputs(run, summary, cfg, out)

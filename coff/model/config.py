@@ -17,6 +17,7 @@ import yaml
 from coff.data.errors import DataError, build_dataclass
 from coff.geometry.grid import BEVGrid
 
+SPLITS = ("backbone", "extractor")
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
 
 
@@ -25,6 +26,13 @@ class ModelConfig:
     """Pillar encoder, 2-D backbone and anchor head; ``grid`` fixes every map shape."""
 
     grid: BEVGrid = field(default_factory=BEVGrid)
+    # Where the network is cut for exchange (docs/model.md): "backbone" = the whole 2-D backbone runs
+    # before fusion and a 1x1 head after it; "extractor" = the paper's VoxelNet split, an extractor
+    # before fusion and an RPN (block1/block2/up_channels below) on the fused map.
+    split: str = "backbone"
+    extractor_channels: int = 64  # split "extractor": width of the extractor's 3x3 convs
+    extractor_layers: int = 1  # split "extractor": 3x3 convs after the strided one
+    absolute_xy: bool = True  # pillar features carry the points' absolute x, y (PointPillars); False zeroes them
     max_points_per_pillar: int = 32  # first-N points of a pillar in input order (deterministic)
     pfn_channels: int = 32
     block1_channels: int = 64  # stride-2 block at map resolution
@@ -58,6 +66,8 @@ class ModelConfig:
             raise ValueError("ModelConfig.anchor_size must be (l, w, h)")
         if not 0 < self.neg_iou <= self.pos_iou <= 1:
             raise ValueError("ModelConfig: need 0 < neg_iou <= pos_iou <= 1")
+        if self.split not in SPLITS:
+            raise ValueError(f"ModelConfig.split must be one of {SPLITS}, got {self.split!r}")
         if self.occupancy_dilation < 1 or self.occupancy_dilation % 2 == 0:
             raise ValueError("ModelConfig.occupancy_dilation must be an odd number >= 1")
 
@@ -140,16 +150,25 @@ def load_config(path: str | Path = DEFAULT_CONFIG_PATH) -> tuple[ModelConfig, Tr
     """
     doc = _read_yaml(path)
     for key in doc:
-        if key not in ("model", "train", "fusion"):
-            raise DataError(path, key, "unknown section (expected 'model', 'train', 'fusion')")
+        if key not in ("model", "train", "fusion", "method"):
+            raise DataError(path, key, "unknown section (expected 'model', 'train', 'fusion', 'method')")
     return ModelConfig.from_dict(doc.get("model") or {}, path), TrainConfig.from_dict(doc.get("train") or {}, path)
 
 
-def save_config(path: str | Path, model_cfg: ModelConfig, train_cfg: TrainConfig | None = None) -> None:
-    """Write the config beside a checkpoint so evaluation reloads exactly what was trained."""
+def save_config(path: str | Path, model_cfg: ModelConfig, train_cfg: TrainConfig | None = None,
+                fusion: dict | None = None, method: str | None = None) -> None:
+    """Write the config beside a checkpoint so evaluation reloads exactly what was trained.
+
+    ``fusion`` (a FusionConfig as a dict) and ``method`` (the fusion trained in the loop) let
+    evaluation run a method's weights with the alignment and constants they were trained with.
+    """
     doc: dict[str, Any] = {"model": model_cfg.to_dict()}
     if train_cfg is not None:
         doc["train"] = train_cfg.to_dict()
+    if fusion is not None:
+        doc["fusion"] = fusion
+    if method is not None:
+        doc["method"] = method
     _write_yaml(path, doc)
 
 

@@ -1,7 +1,8 @@
 """The cooperative detector: points -> shared 128-channel BEV map; fused map -> boxes.
 
 Fusion happens between :meth:`CooperativeDetector.encode_batch` and
-:meth:`CooperativeDetector.head` (coff.fusion), so one detector serves every fusion method.
+:meth:`CooperativeDetector.head` (coff.fusion), so one detector class serves every fusion method;
+``ModelConfig.split`` decides whether the RPN runs before fusion (in ``encode``) or after it (in ``head``).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import yaml
 from torch import Tensor, nn
 
 from coff.data.types import Detections
-from coff.model.backbone import BEVBackbone
+from coff.model.backbone import BEVBackbone, MultiScaleBlocks, PillarExtractor
 from coff.model.config import ModelConfig
 from coff.model.encoder import PillarEncoder
 from coff.model.head import AnchorHead, HeadOutput
@@ -31,12 +32,21 @@ class CooperativeDetector(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.voxelizer = PillarVoxelizer(cfg.grid, cfg.max_points_per_pillar)
+        self.voxelizer = PillarVoxelizer(cfg.grid, cfg.max_points_per_pillar, cfg.absolute_xy)
         self.encoder = PillarEncoder(cfg.grid, cfg.pfn_channels, cfg.bn_momentum)
-        self.backbone = BEVBackbone(self.encoder.out_channels, cfg.block1_channels, cfg.block1_layers,
-                                    cfg.block2_channels, cfg.block2_layers, cfg.up_channels, cfg.channels,
-                                    cfg.grid.stride, cfg.occupancy_dilation, cfg.bn_momentum)
-        self.anchor_head = AnchorHead(self.backbone.out_channels, cfg)
+        self.rpn: MultiScaleBlocks | None = None
+        if cfg.split == "backbone":
+            self.backbone = BEVBackbone(self.encoder.out_channels, cfg.block1_channels, cfg.block1_layers,
+                                        cfg.block2_channels, cfg.block2_layers, cfg.up_channels, cfg.channels,
+                                        cfg.grid.stride, cfg.occupancy_dilation, cfg.bn_momentum)
+        else:  # "extractor": the exchanged map is the extractor's; the RPN runs on the fused map
+            self.backbone = PillarExtractor(self.encoder.out_channels, cfg.extractor_channels, cfg.extractor_layers,
+                                            cfg.channels, cfg.grid.stride, cfg.occupancy_dilation, cfg.bn_momentum)
+            self.rpn = MultiScaleBlocks(self.backbone.out_channels, 1, cfg.block1_channels, cfg.block1_layers,
+                                        cfg.block2_channels, cfg.block2_layers, cfg.up_channels, cfg.channels,
+                                        cfg.bn_momentum)
+        head_in = self.rpn.out_channels if self.rpn is not None else self.backbone.out_channels
+        self.anchor_head = AnchorHead(head_in, cfg)
         self.weights_version = "init"  # set by load_detector to the weights file's hash
 
     @property
@@ -56,7 +66,9 @@ class CooperativeDetector(nn.Module):
         return self.backbone(pseudo_image, pillars.occupied)  # (B, C, H, W)
 
     def head(self, fused: Tensor) -> HeadOutput:
-        """fused (B, 128, H, W) -> raw head maps."""
+        """fused (B, 128, H, W) -> raw head maps (through the RPN first with split "extractor")."""
+        if self.rpn is not None:
+            fused = self.rpn(fused)  # (B, 128, H, W)
         return self.anchor_head(fused)
 
     def forward(self, points_list: list[Tensor]) -> HeadOutput:
@@ -94,6 +106,15 @@ def resolve_weights(path_or_name: str | Path) -> tuple[Path, Path]:
         beside = path.with_suffix(".yaml")
         return path, beside if beside.is_file() else path.parent / "config.yaml"
     return WEIGHTS_DIR / f"{path_or_name}.safetensors", WEIGHTS_DIR / f"{path_or_name}.yaml"
+
+
+def trained_fusion(path_or_name: str | Path) -> dict:
+    """The ``fusion:`` section saved beside the weights (what was trained in the loop; {} if none)."""
+    _, config = resolve_weights(path_or_name)
+    if not config.is_file():
+        raise FileNotFoundError(f"detector config not found beside the weights: {config}")
+    doc = yaml.safe_load(config.read_text()) or {}
+    return dict(doc.get("fusion") or {}) if isinstance(doc, dict) else {}
 
 
 def load_detector(path_or_name: str | Path = "default", device: str | torch.device = "cpu") -> CooperativeDetector:

@@ -30,9 +30,11 @@ class Pillars:
 class PillarVoxelizer:
     """Crop points to the grid range and decorate them as PointPillars does."""
 
-    def __init__(self, grid: BEVGrid, max_points_per_pillar: int = 32):
+    def __init__(self, grid: BEVGrid, max_points_per_pillar: int = 32, absolute_xy: bool = True):
         self.grid = grid
         self.max_points = int(max_points_per_pillar)
+        # False: x, y enter only as offsets, so a pillar's features do not say where the sensor was.
+        self.absolute_xy = absolute_xy
 
     def __call__(self, points_list: list[Tensor]) -> Pillars:
         """``points_list``: B tensors (N_b, 4) in the sensor frame, all on one device."""
@@ -70,8 +72,9 @@ class PillarVoxelizer:
         pillar_mean = xyz_sum / kept_counts  # (n_pillars, 3)
         centre_x = g.x_range[0] + (col.float() + 0.5) * g.cell
         centre_y = g.y_range[0] + (row.float() + 0.5) * g.cell
+        absolute = points if self.absolute_xy else torch.cat([torch.zeros_like(points[:, :2]), points[:, 2:]], dim=1)
         features = torch.cat([
-            points,                                              # x, y, z, i
+            absolute,                                            # x, y (or 0, 0), z, i
             points[:, :3] - pillar_mean[pillar_of_point],        # offsets to the pillar mean
             (points[:, 0] - centre_x).unsqueeze(1),              # offsets to the pillar centre
             (points[:, 1] - centre_y).unsqueeze(1),

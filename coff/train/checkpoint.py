@@ -22,13 +22,14 @@ MODEL_FILE, CONFIG_FILE, STATE_FILE, METRICS_FILE = "model.safetensors", "config
 
 
 def save_checkpoint(out_dir: Path, model: nn.Module, model_cfg: ModelConfig, train_cfg: TrainConfig,
-                    optimizer, scheduler, step: int, extra: dict | None = None) -> None:
-    """Write weights, config and resume state atomically."""
+                    optimizer, scheduler, step: int, extra: dict | None = None, fusion: dict | None = None) -> None:
+    """Write weights, config (with the fusion trained in the loop) and resume state atomically."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     _atomic(out_dir / MODEL_FILE, lambda p: save_file(tensors, str(p)))
-    _atomic(out_dir / CONFIG_FILE, lambda p: save_config(p, model_cfg, train_cfg))
+    method = (extra or {}).get("fusion")
+    _atomic(out_dir / CONFIG_FILE, lambda p: save_config(p, model_cfg, train_cfg, fusion, method))
     state = {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
              "rng": rng_state(), "extra": extra or {}}
     _atomic(out_dir / STATE_FILE, lambda p: torch.save(state, p))

@@ -24,6 +24,8 @@ def add_commands(subparsers) -> None:
     group = p.add_mutually_exclusive_group()
     group.add_argument("--epochs", type=int, help="override train.epochs")
     group.add_argument("--steps", type=int, help="total optimiser steps (overrides epochs)")
+    p.add_argument("--align", choices=("features", "points"),
+                   help="how senders reach the receiver grid in the loop (overrides fusion.align; docs/fusion.md)")
     p.add_argument("--init", type=Path, help="start from these weights (checkpoint dir or .safetensors)")
     p.add_argument("--split", default="train", help="training split (default train)")
     p.add_argument("--val-split", default="validate", help="validation split; skipped if absent")
@@ -51,6 +53,8 @@ def run_train(args: argparse.Namespace) -> int:
         overrides["steps"] = None
     train_cfg = dataclasses.replace(train_cfg, **overrides)
     fusion_section = (yaml.safe_load(Path(args.config).read_text()) or {}).get("fusion") or {}
+    if args.align:
+        fusion_section = {**fusion_section, "align": args.align}
     fusion_cfg = FusionConfig.from_dict(fusion_section, str(args.config))
 
     if not (args.data / args.split).is_dir():

@@ -169,11 +169,12 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
                 if progress:
                     bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items()))
             if step % train_cfg.ckpt_every == 0 and step < end:
-                _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion, total)
+                _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion, total,
+                      fusion_cfg)
             if step >= end:
                 break
     bar.close()
-    _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion, total)
+    _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion, total, fusion_cfg)
     result.step, result.detector = step, detector
     return result
 
@@ -184,11 +185,12 @@ def _finite(row: dict) -> dict:
 
 
 def _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info: DistInfo, fusion,
-          total: int) -> None:
+          total: int, fusion_cfg) -> None:
     broadcast_buffers(detector)  # BatchNorm stats of rank 0 everywhere: every rank's model is the same
     if info.is_main:
         ckpt.save_checkpoint(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step,
-                             extra={"fusion": fusion, "world_size": info.world_size, "total_steps": total})
+                             extra={"fusion": fusion, "world_size": info.world_size, "total_steps": total},
+                             fusion=fusion_cfg.to_dict())
     barrier()
 
 
