@@ -141,6 +141,7 @@ class FrameRecord:
     infos: dict[str, list] = field(default_factory=dict)  # variant name -> per-sender fusion infos
     payload_bytes: dict[str, int] = field(default_factory=dict)  # payload kind -> bytes this frame
     sender_yaw_deg: list[float] = field(default_factory=list)  # each used sender's heading relative to the receiver
+    gt_receiver_points: np.ndarray | None = None  # (M,) receiver's own points on each counted GT box
 
 
 @dataclass
@@ -221,17 +222,30 @@ def visible_points(frame: CoopFrame) -> np.ndarray:
     return np.max(np.stack(per_agent), axis=0)
 
 
-def counted_gt(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> tuple[np.ndarray, dict[str, int]]:
-    """GT boxes in the receiver frame that count (in range, >= min_points), and the counts."""
+def _counted_mask(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Receiver-frame GT boxes, which of them count (in range, >= min_points), which are in range."""
     boxes = frame.gt_in_receiver_frame()
     points = visible_points(frame)
     in_range = grid.contains(boxes[:, :2]) if len(boxes) else np.zeros(0, dtype=bool)
     keep = metrics.gt_filter(boxes, points, grid, min_points=cfg.min_points) if len(boxes) else in_range
+    return boxes, keep, in_range
+
+
+def counted_gt(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> tuple[np.ndarray, dict[str, int]]:
+    """GT boxes in the receiver frame that count (in range, >= min_points), and the counts."""
+    boxes, keep, in_range = _counted_mask(frame, grid, cfg)
     dist = np.hypot(boxes[keep, 0], boxes[keep, 1])
     stats = {"in_range": int(in_range.sum()), "counted": int(keep.sum()),
              "excluded_few_points": int(in_range.sum() - keep.sum()),
              "near": int((dist < cfg.near_far_m).sum()), "far": int((dist >= cfg.near_far_m).sum())}
     return boxes[keep], stats
+
+
+def receiver_points(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> np.ndarray:
+    """(M,) the receiver's own points on each counted GT box (the order of :func:`counted_gt`); -1 if unknown."""
+    _, keep, _ = _counted_mask(frame, grid, cfg)
+    own = frame.gt.visibility.get(frame.receiver.cav_id) if frame.gt.visibility else None
+    return np.asarray(own)[keep].astype(np.int64) if own is not None else np.full(int(keep.sum()), -1)
 
 
 def selected_senders(frame: CoopFrame, fusion_cfg: FusionConfig) -> list[int]:
@@ -413,6 +427,7 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
     gt_boxes, gt_stats = counted_gt(frame, grid, cfg)
     kind = scenario_kind(frame.scenario)
     record = FrameRecord(frame.scenario, kind, lidar, frame.timestamp, len(senders), gt_boxes, gt_stats)
+    record.gt_receiver_points = receiver_points(frame, grid, cfg)
     # A detector that runs only early fusion never needs the agents' own maps.
     needs_maps = {v.weights for v in variants if v.method != "early"}
     encoded = {key: encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg)) if key in needs_maps else None

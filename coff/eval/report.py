@@ -92,6 +92,16 @@ def _signed(value) -> str:
     return "–" if value is None else f"{value:+.1f}"
 
 
+def _ci(interval, digits: int = 1) -> str:
+    """A 95 % interval (coff.eval.stats) as ``" [low, high]"`` in %, an empty string when there is none."""
+    return "" if not interval else f" [{100 * interval[0]:.{digits}f}, {100 * interval[1]:.{digits}f}]"
+
+
+def _ap_cell(block: dict, metric: str = "ap") -> str:
+    """A value in %, with its bootstrap interval beside it for AP (``54.0 [49.1, 58.8]``)."""
+    return _pct(block[metric]) + (_ci(block.get("ap_ci95")) if metric == "ap" and block[metric] is not None else "")
+
+
 def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -122,11 +132,34 @@ def paper_style_table(summary: dict, metric: str = "recall") -> str:
         cells = [_row_label(summary, kind)]
         for m in methods:
             blocks = summary["methods"][m][kind]
-            cells.append(f"{_pct(blocks['near'][metric])} / {_pct(blocks['far'][metric])}")
+            cells.append(f"{_ap_cell(blocks['near'], metric)} / {_ap_cell(blocks['far'], metric)}")
         imp = summary["improvement_coff_over_fcooper_pct"][kind]
         cells.append(f"{_signed(imp['near'][metric])} / {_signed(imp['far'][metric])}")
         rows.append(cells)
     return _md_table(header, rows)
+
+
+def significance_table(summary: dict) -> str:
+    """Per scenario and pair of methods: AP(a) − AP(b) in points, its 95 % paired bootstrap interval."""
+    rows = []
+    for kind in _present(summary):
+        for pair, d in summary.get("significance", {}).get(kind, {}).items():
+            flag = "–" if d["significant"] is None else ("yes" if d["significant"] else "no")
+            interval = d["diff_ap_ci95"]
+            rows.append([_row_label(summary, kind), pair.replace(" - ", " − "),
+                         _signed(None if d["diff_ap"] is None else 100 * d["diff_ap"]),
+                         "–" if not interval else f"[{100 * interval[0]:+.1f}, {100 * interval[1]:+.1f}]", flag])
+    return _md_table(["scenario", "a − b", "ΔAP (points)", "95 % interval", "significant"], rows) if rows else ""
+
+
+def _differences_section(summary: dict) -> list[str]:
+    table = significance_table(summary)
+    if not table:
+        return []
+    return ["### Differences in AP@0.5 (all ranges), 95 % paired bootstrap", "",
+            "AP of method a minus AP of method b, in percentage points; both resampled with the same frames in "
+            "each bootstrap resample. Significant: the 95 % interval of the difference excludes 0.", "",
+            table, ""]
 
 
 def side_by_side_table(summary: dict) -> str:
@@ -165,8 +198,8 @@ def main_table(summary: dict) -> str:
         imp = summary["improvement_coff_over_fcooper_pct"][kind]
         row += f"{_signed(imp['near']['recall']):>8} /{_signed(imp['far']['recall']):>6}"
         lines.append(row)
-    ap = "  ".join(f"{m}={_pct(summary['methods'][m]['all']['all']['ap'])}" for m in methods)
-    lines.append(f"AP@0.5 (all frames, %): {ap}")
+    ap = "  ".join(f"{m}={_ap_cell(summary['methods'][m]['all']['all'])}" for m in methods)
+    lines.append(f"AP@0.5 (all frames, %, 95% bootstrap interval): {ap}")
     return "\n".join(lines)
 
 
@@ -372,6 +405,8 @@ def write_report(summary: dict, figs: dict[str, Path], out: Path) -> Path:
               "### Ours: recall (%) near / far", "", paper_style_table(summary, "recall"), "",
               "### Ours: precision (%) near / far", "", paper_style_table(summary, "precision"), "",
               "### Ours: AP@0.5 (%) near / far (all scores)", "", paper_style_table(summary, "ap"), "",
+              "AP in brackets: 95 % bootstrap interval (frames resampled with replacement; docs/report-format.md).", "",
+              *_differences_section(summary),
               "### Side by side with the paper (paper: its \"precision\"; ours: recall)", "",
               side_by_side_table(summary), "",
               "The paper's rows come from real data (KITTI HDL-64 and the T&J VLP-16 set); ours from the coff "

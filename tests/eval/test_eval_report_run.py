@@ -19,7 +19,7 @@ from coff.model.detector import CooperativeDetector
 
 GRID = BEVGrid(x_range=(0.0, 25.6), y_range=(-12.8, 12.8), z_range=(-3.0, 1.0), cell=0.8, stride=2)
 METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff")
-BLOCK_KEYS = {"precision", "recall", "ap", "tp", "fp", "gt"}
+BLOCK_KEYS = {"precision", "recall", "recall_ci95", "ap", "ap_ci95", "tp", "fp", "gt"}
 
 
 def _car(x, y, yaw=0.0):
@@ -86,8 +86,11 @@ def test_metrics_json_schema(tiny_run):
                 assert set(block) == BLOCK_KEYS
                 assert block["tp"] + block["fp"] >= 0 and isinstance(block["gt"], int)
     # no multilane frame: counts are zero and rates are null, not NaN
-    assert doc["methods"]["coff"]["multilane"]["all"] == {"precision": None, "recall": None, "ap": None,
-                                                          "tp": 0, "fp": 0, "gt": 0}
+    assert doc["methods"]["coff"]["multilane"]["all"] == {"precision": None, "recall": None, "recall_ci95": None,
+                                                          "ap": None, "ap_ci95": None, "tp": 0, "fp": 0, "gt": 0}
+    overall = doc["methods"]["fcooper"]["all"]["all"]
+    low, high = overall["ap_ci95"]
+    assert low <= overall["ap"] <= high
     assert set(doc["bandwidth_bytes"]) == set(METHODS)
     assert doc["bandwidth_bytes"]["ego"] == 0
     assert doc["config"]["iou_threshold"] == 0.5 and doc["config"]["score_threshold"] == 0.5

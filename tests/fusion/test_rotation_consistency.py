@@ -1,0 +1,227 @@
+"""Rotation self-consistency of the shared BEV map, with the shipped default weights.
+
+One seeded simulated cloud (parking, hdl64, seed 2024, scene 5, split test) is expressed in a
+frame turned by theta about a pivot, encoded there and brought back two ways: the *map path*
+(``warp_to_receiver`` with the turned->original transform, then head + decode: what feature-level
+fusion does) and the *boxes path* (decode in the turned frame, then move the boxes: what late
+fusion does).  Both are compared with the boxes of the unturned encoding.  A reference box is an
+unturned box with score >= 0.5 whose centre is within 30 m of the pivot and 2 m inside the grid in
+both frames; it is *matched* when a box of the path (any decoded score >= 0.05) has BEV IoU >= 0.5
+with it (greedy one-to-one).  ``bench/equivariance.py`` runs the same comparison over more clouds
+(docs/benchmarks.md, "Rotation self-consistency").
+
+Pivot: the sensor origin (0, 0) for the quarter turns.  It is a corner of the 0.4 m pillar grid
+and of the 0.8 m map grid, so a +-90 degree turn maps every pillar onto a pillar with exactly the
+same points (asserted below) and every map cell onto a map cell (the warp is an exact copy,
+bilinear == nearest); the sensor also stays where the detector was trained to see it.  A half
+turn has no common region about the origin (the grid only looks forward), so 180 degrees is
+turned about the grid centre (35.2, 0), also a pillar and map-cell corner.
+
+Tolerances (measured values on this cloud in brackets; "12 clouds" = the 12 first clouds of
+``bench/equivariance.sample_clouds``):
+
+(a) theta = 0 (identity): boxes within 1e-4 m / rad, scores within 1e-5, same count, both paths;
+    the warped map equals the map bit for bit.
+(b) boxes path, +-90 degrees about the origin: matched >= 75 % of the reference boxes (94 %, 91 %;
+    62-100 % over 12 clouds), mean centre error <= 0.40 m = half a map cell (0.22, 0.31 m; <= 0.34 m
+    over 12 clouds), mean |yaw error| mod 180 <= 10 degrees (6.9, 4.7), mean |score diff| <= 0.30
+    (0.23, 0.15).  Not tighter, because what is left is not discretisation (pillar contents are
+    identical) but the network's own lack of rotation equivariance: the pillar net sees absolute
+    x, y and offset vectors that turn with the frame, and the 3x3 kernels are learned.  For scale:
+    a pure 8 m (10 map cell) shift gives a mean centre error of 0.06 m on 6 clouds.
+    180 degrees about the grid centre is NOT consistent even on the boxes path: the sensor moves
+    to (70.4, 0) and looks backwards, a view the detector never trained on (it saw the sensor at
+    the origin, turned +-45 degrees): matched 2 / 28 here, 16 % over 6 clouds.  The test pins that
+    at <= 25 %; if it fails because more boxes match, the detector became viewpoint-invariant:
+    good news, update the bound and docs/benchmarks.md.
+(c) map path, the defect: at +-90 degrees about the origin the warped-back map matches at most 40 %
+    as many reference boxes as the boxes path, i.e. it loses >= 60 % of the matches (4 vs 15 and
+    0 vs 10 here; 60-100 % lost over 12 clouds).  The warp itself is exact there, so the loss is
+    the channels still describing headings and offsets in the turned frame (the 1x1 head reads a
+    car turned by 90 degrees as one on the other anchor).  Control: for the 8 m shift the map path
+    matches exactly as many boxes as the boxes path, and >= 90 % of the reference (26 / 27).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from coff.data.types import Detections
+from coff.eval.metrics import match_frame
+from coff.fusion.warp import warp_to_receiver
+from coff.geometry.boxes import transform_boxes
+from coff.geometry.transforms import invert, transform_points
+from coff.model.detector import load_detector
+from coff.sim.simulate import SimConfig, simulate_scenario
+
+ORIGIN, CENTRE = (0.0, 0.0), (35.2, 0.0)
+RADIUS_M, MARGIN_M = 30.0, 2.0
+REF_SCORE, IOU, DECODE_SCORE = 0.5, 0.5, 0.05
+MIN_REFERENCE = 8  # fewer reference boxes would make the fractions below meaningless
+
+# (b) boxes path, +-90 degrees about the origin
+LATE_MIN_MATCHED, LATE_MAX_CENTRE_M, LATE_MAX_YAW_DEG, LATE_MAX_SCORE = 0.75, 0.40, 10.0, 0.30
+LATE_HALF_TURN_MAX_MATCHED = 0.25  # 180 degrees about the centre: pinned known failure
+# (c) map path
+MAP_MAX_SHARE_OF_LATE = 0.40  # warped-back map keeps at most this share of the boxes path's matches
+SHIFT_M, SHIFT_MIN_MATCHED = 8.0, 0.90
+
+
+def turn_about(theta_deg: float, pivot) -> np.ndarray:
+    """Turned->original 4x4: rotation by theta about z through ``pivot``; exact for multiples of 90."""
+    c, s = math.cos(math.radians(theta_deg)), math.sin(math.radians(theta_deg))
+    if theta_deg % 90 == 0:
+        c, s = float(round(c)), float(round(s))
+    T = np.identity(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = np.asarray(pivot) - T[:2, :2] @ np.asarray(pivot)
+    return T
+
+
+def shift_x(metres: float) -> np.ndarray:
+    T = np.identity(4)
+    T[0, 3] = -metres
+    return T
+
+
+@pytest.fixture(scope="module")
+def setup():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    detector = load_detector("default")
+    cfg = SimConfig(scenario="parking", lidar="hdl64", n_senders=0, n_frames=1, seed=2024, index=5, split="test")
+    points = next(iter(simulate_scenario(cfg))).receiver.points
+    fmap = _encode(detector, points)
+    yield detector, points, fmap, _decode(detector, fmap)
+    torch.set_num_threads(threads)
+
+
+def _encode(detector, points: np.ndarray) -> torch.Tensor:
+    with torch.no_grad():
+        return detector.encode(torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)))
+
+
+def _decode(detector, fmap: torch.Tensor) -> Detections:
+    with torch.no_grad():
+        return detector.decode(detector.head(fmap[None]), score_threshold=DECODE_SCORE)[0]
+
+
+def _paths(detector, points, T, mode="bilinear"):
+    """(map-path detections, boxes-path detections, turned map, warped map), original frame."""
+    fmap = _encode(detector, transform_points(points, invert(T)))
+    warped, _ = warp_to_receiver(fmap, T, detector.cfg.grid, mode=mode)
+    turned = _decode(detector, fmap)
+    return _decode(detector, warped), Detections(transform_boxes(turned.boxes, T), turned.scores), fmap, warped
+
+
+def _region(boxes: np.ndarray, T: np.ndarray, grid, pivot) -> np.ndarray:
+    def inside(xy):
+        return ((xy[:, 0] >= grid.x_range[0] + MARGIN_M) & (xy[:, 0] < grid.x_range[1] - MARGIN_M)
+                & (xy[:, 1] >= grid.y_range[0] + MARGIN_M) & (xy[:, 1] < grid.y_range[1] - MARGIN_M))
+    xy = boxes[:, :2]
+    disc = np.hypot(xy[:, 0] - pivot[0], xy[:, 1] - pivot[1]) <= RADIUS_M
+    return disc & inside(xy) & inside((xy - T[:2, 3]) @ T[:2, :2])
+
+
+def _compare(ref: Detections, cand: Detections, region: np.ndarray) -> dict:
+    keep = (ref.scores >= REF_SCORE) & region
+    rb, rs = ref.boxes[keep], ref.scores[keep]
+    m = match_frame(cand.boxes, cand.scores, rb, iou_threshold=IOU)
+    hit = m.gt_pred >= 0
+    cb, cs = cand.boxes[m.gt_pred[hit]], cand.scores[m.gt_pred[hit]]
+    yaw = np.degrees(rb[hit, 6] - cb[:, 6])
+    return {"ref": len(rb), "matched": int(hit.sum()), "share": hit.sum() / max(len(rb), 1),
+            "centre": float(np.mean(np.hypot(*(rb[hit, :2] - cb[:, :2]).T))) if hit.any() else math.nan,
+            "yaw": float(np.mean(np.abs((yaw + 90.0) % 180.0 - 90.0))) if hit.any() else math.nan,
+            "score": float(np.mean(np.abs(rs[hit] - cs))) if hit.any() else math.nan}
+
+
+def test_zero_turn_reproduces_the_unturned_boxes_exactly(setup):
+    detector, points, fmap, ref = setup
+    T = turn_about(0.0, CENTRE)
+    assert np.array_equal(T, np.identity(4))
+    via_map, via_boxes, turned, warped = _paths(detector, points, T)
+    assert torch.equal(turned, fmap) and torch.equal(warped, fmap)
+    for det in (via_map, via_boxes):
+        assert len(det.boxes) == len(ref.boxes) > 0
+        np.testing.assert_allclose(det.boxes, ref.boxes, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(det.scores, ref.scores, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("theta", [90.0, -90.0])
+def test_quarter_turn_about_the_origin_maps_pillars_onto_pillars(setup, theta):
+    detector, points, _, _ = setup
+    g = detector.cfg.grid
+    T = turn_about(theta, ORIGIN)
+
+    def counts(p):  # (ny, nx) points per pillar as the voxeliser keeps them
+        pillars = detector.voxelizer([torch.from_numpy(np.ascontiguousarray(p))])
+        out = torch.zeros(g.ny * g.nx, dtype=torch.long)
+        out[pillars.pillar_cell] = pillars.points_per_pillar
+        return out.view(g.ny, g.nx).numpy()
+
+    before, after = counts(points), counts(transform_points(points, invert(T)))
+    xs = g.x_range[0] + (np.arange(g.nx) + 0.5) * g.cell
+    ys = g.y_range[0] + (np.arange(g.ny) + 0.5) * g.cell
+    cx, cy = np.meshgrid(xs, ys)  # original pillar centres -> turned frame
+    centres = np.stack([cx.ravel(), cy.ravel(), np.zeros(cx.size)], axis=1) @ invert(T)[:3, :3].T
+    col = np.floor((centres[:, 0] - g.x_range[0]) / g.cell).astype(int)
+    row = np.floor((centres[:, 1] - g.y_range[0]) / g.cell).astype(int)
+    ok = (col >= 0) & (col < g.nx) & (row >= 0) & (row < g.ny)
+    assert (before.ravel()[ok] > 0).sum() > 300
+    np.testing.assert_array_equal(before.ravel()[ok], after[row[ok], col[ok]])
+
+
+@pytest.mark.parametrize("theta", [90.0, -90.0])
+def test_late_path_quarter_turn_about_the_origin_is_consistent(setup, theta):
+    detector, points, _, ref = setup
+    T = turn_about(theta, ORIGIN)
+    _, via_boxes, _, _ = _paths(detector, points, T)
+    r = _compare(ref, via_boxes, _region(ref.boxes, T, detector.cfg.grid, ORIGIN))
+    assert r["ref"] >= MIN_REFERENCE, r
+    assert r["share"] >= LATE_MIN_MATCHED, r
+    assert r["centre"] <= LATE_MAX_CENTRE_M, r
+    assert r["yaw"] <= LATE_MAX_YAW_DEG, r
+    assert r["score"] <= LATE_MAX_SCORE, r
+
+
+def test_late_path_half_turn_about_the_centre_is_not_consistent_today(setup):
+    """Pinned known failure: the detector depends on where the sensor sits (see module docstring)."""
+    detector, points, _, ref = setup
+    T = turn_about(180.0, CENTRE)
+    _, via_boxes, _, _ = _paths(detector, points, T)
+    r = _compare(ref, via_boxes, _region(ref.boxes, T, detector.cfg.grid, CENTRE))
+    assert r["ref"] >= MIN_REFERENCE, r
+    assert r["share"] <= LATE_HALF_TURN_MAX_MATCHED, (
+        f"boxes path at 180 degrees about the grid centre now matches {r['share']:.0%}: the detector got "
+        f"viewpoint-invariant; raise the pinned bound and update docs/benchmarks.md ({r})")
+
+
+@pytest.mark.parametrize("theta", [90.0, -90.0])
+def test_map_path_quarter_turn_loses_most_matches(setup, theta):
+    detector, points, _, ref = setup
+    T = turn_about(theta, ORIGIN)
+    via_map, via_boxes, turned, warped = _paths(detector, points, T)
+    nearest, _ = warp_to_receiver(turned, T, detector.cfg.grid, mode="nearest")
+    assert torch.equal(nearest, warped)  # an exact cell copy: nothing is lost to resampling
+    region = _region(ref.boxes, T, detector.cfg.grid, ORIGIN)
+    late, early = _compare(ref, via_boxes, region), _compare(ref, via_map, region)
+    assert late["ref"] >= MIN_REFERENCE and late["matched"] > 0, late
+    assert early["matched"] <= MAP_MAX_SHARE_OF_LATE * late["matched"], (
+        f"warped-back map matches {early['matched']} of {early['ref']} boxes against the boxes path's "
+        f"{late['matched']}: the map got rotation-equivariant, update the bound and docs/benchmarks.md")
+
+
+def test_map_path_whole_cell_shift_is_consistent(setup):
+    """Control: a pure translation by whole map cells keeps the map path as good as the boxes path."""
+    detector, points, _, ref = setup
+    T = shift_x(SHIFT_M)
+    via_map, via_boxes, _, _ = _paths(detector, points, T)
+    region = _region(ref.boxes, T, detector.cfg.grid, ORIGIN)
+    early, late = _compare(ref, via_map, region), _compare(ref, via_boxes, region)
+    assert early["ref"] >= MIN_REFERENCE, early
+    assert early["matched"] == late["matched"], (early, late)
+    assert early["share"] >= SHIFT_MIN_MATCHED, early
