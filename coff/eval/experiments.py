@@ -708,6 +708,34 @@ def _protocol_block(records: Sequence[FrameRecord]) -> dict:
     return out
 
 
+RECEIVER_MIN_POINTS = 5  # the single-vehicle target counts cars with >= 5 points of the receiver's own
+
+
+def receiver_visible(records: Sequence[FrameRecord], min_points: int = RECEIVER_MIN_POINTS,
+                     iou_threshold: float = 0.5) -> list[FrameRecord]:
+    """Records whose GT is only the cars the receiver itself sees with >= ``min_points`` points.
+
+    Detections that match (BEV IoU >= ``iou_threshold``) one of the cars left out are dropped rather
+    than counted as false positives, as KITTI's "don't care" regions are.
+    """
+    from coff.geometry.iou import bev_iou
+
+    out = []
+    for r in records:
+        if r.gt_receiver_points is None or np.any(r.gt_receiver_points < 0):
+            continue  # no per-agent visibility in the files: the filter is undefined
+        keep = r.gt_receiver_points >= min_points
+        left_out = r.gt_boxes[~keep]
+        detections = {}
+        for name, d in r.detections.items():
+            ignore = (bev_iou(d.boxes, left_out) >= iou_threshold).any(axis=1) if len(left_out) and len(d) \
+                else np.zeros(len(d), dtype=bool)
+            detections[name] = Detections(d.boxes[~ignore], d.scores[~ignore])
+        out.append(dataclasses.replace(r, gt_boxes=r.gt_boxes[keep], gt_receiver_points=r.gt_receiver_points[keep],
+                                       detections=detections))
+    return out
+
+
 def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, context: dict | None = None) -> dict:
     """The metrics.json document (docs/report-format.md)."""
     records = run.records
@@ -755,6 +783,8 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
         "counts": _protocol_block(records),
         "methods": methods,
         "significance": intervals["significance"],
+        "ego_receiver_visible": {"min_receiver_points": RECEIVER_MIN_POINTS,
+                                 **by_scenario(receiver_visible(records), "ego", cfg)},
         "improvement_coff_over_fcooper_pct": improvement,
         "bandwidth_bytes": bw["per_method"],
         "bandwidth": bw,
