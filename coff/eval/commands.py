@@ -17,7 +17,9 @@ def add_commands(subparsers) -> None:
 
     p = subparsers.add_parser("calibrate", help="search CoFF's constants on the validation split")
     p.add_argument("--data", required=True, type=Path)
-    p.add_argument("--weights", default="default")
+    p.add_argument("--weights", default="coff", help="the detector to calibrate on (default: the CoFF-trained one)")
+    p.add_argument("--align", choices=("features", "points"),
+                   help="sender alignment (default: the one the weights were trained with)")
     p.add_argument("--out", default=Path("calib.yaml"), type=Path, help="FusionConfig YAML to write")
     p.add_argument("--val-split", default="validate")
     p.add_argument("--test-split", default="test", help="split on which paper and calibrated constants are compared "
@@ -100,7 +102,12 @@ def cmd_eval(args) -> int:
 def cmd_calibrate(args) -> int:
     from coff.eval.calibrate import run_calibration
 
+    import dataclasses
+
+    from coff.fusion.pipeline import trained_alignment
+
     fusion_cfg, cfg = _configs(args)
+    fusion_cfg = dataclasses.replace(fusion_cfg, align=args.align or trained_alignment(args.weights))
     test_split = None if args.test_split == "none" else args.test_split
     result, path = run_calibration(args.data, args.weights, args.out, args.val_split, test_split, fusion_cfg, cfg,
                                    args.rounds, args.max_frames, args.device)

@@ -11,11 +11,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from coff.eval.experiments import METHODS, TRAINED, WeightSet
-from coff.model.detector import load_detector, trained_fusion
+from coff.fusion.pipeline import METHOD_WEIGHTS, trained_alignment
+from coff.model.detector import load_detector
 
 PROTOCOLS = ("per-method", "paper")
-METHOD_WEIGHTS = {"ego": "ego", "late": "ego", "early": "early", "fcooper": "fcooper",
-                  "coff_noenh": "coff_noenh", "coff": "coff"}  # method -> shipped weights name
 PAPER_WEIGHTS = "fcooper"  # the paper protocol's one extractor: maxout-trained
 
 
@@ -25,11 +24,6 @@ def weights_path(name: str, weights_dir: Path | None) -> str | Path:
         return name
     folder = Path(weights_dir) / name
     return folder if folder.is_dir() else Path(weights_dir) / f"{name}.safetensors"
-
-
-def trained_alignment(weights: str | Path) -> str:
-    """The alignment the weights were trained with ("features" when the config does not say)."""
-    return str(trained_fusion(weights).get("align", "features"))
 
 
 def load_weight_set(protocol: str = "per-method", weights: str | Path = PAPER_WEIGHTS,

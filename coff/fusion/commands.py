@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -9,7 +10,7 @@ from tqdm import tqdm
 
 from coff.data.opv2v import OPV2VDataset
 from coff.fusion.config import FusionConfig
-from coff.fusion.pipeline import METHODS, CooperativeInference
+from coff.fusion.pipeline import METHOD_WEIGHTS, METHODS, CooperativeInference, trained_alignment
 
 
 def add_commands(subparsers) -> None:
@@ -19,10 +20,13 @@ def add_commands(subparsers) -> None:
     p.add_argument("--data", required=True, type=Path, help="OPV2V-layout root folder")
     p.add_argument("--split", default="test")
     p.add_argument("--method", default="coff", choices=METHODS)
-    p.add_argument("--weights", default="default", help="shipped weights name, checkpoint dir or .safetensors")
+    p.add_argument("--weights", help="shipped weights name, checkpoint dir or .safetensors "
+                                      "(default: the method's own shipped weights, coff/weights/<method>; late: ego)")
     p.add_argument("--scenario", default=None, help="only this scenario (default: all)")
     p.add_argument("--out", required=True, type=Path, help="folder for <scenario>/<timestamp>.json")
     p.add_argument("--fusion-config", type=Path, default=None, help="FusionConfig YAML (default constants)")
+    p.add_argument("--align", choices=("features", "points"),
+                   help="sender alignment (default: the one the weights were trained with)")
     p.add_argument("--score-threshold", type=float, default=0.1)
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.set_defaults(func=run_detect)
@@ -38,12 +42,14 @@ def prediction_record(frame, detections, infos, method: str, model_id: str) -> d
 
 def run_detect(args) -> int:
     """Detect every frame of the split (or one scenario) and write one JSON per frame."""
+    weights = args.weights or METHOD_WEIGHTS[args.method]
     cfg = FusionConfig.from_yaml(args.fusion_config) if args.fusion_config else FusionConfig()
+    cfg = dataclasses.replace(cfg, align=args.align or trained_alignment(weights))
     dataset = OPV2VDataset(args.data, args.split)
     scenarios = [args.scenario] if args.scenario else dataset.scenarios()
     if args.scenario and args.scenario not in dataset.scenarios():
         raise ValueError(f"scenario {args.scenario!r} not in {args.data}/{args.split}: {dataset.scenarios()}")
-    infer = CooperativeInference.from_weights(args.weights, cfg, args.device, args.score_threshold)
+    infer = CooperativeInference.from_weights(weights, cfg, args.device, args.score_threshold)
     jobs = [(s, t) for s in scenarios for t in dataset.timestamps(s)]
     for scenario, timestamp in tqdm(jobs, desc=f"detect {args.method}", unit="frame"):
         frame = dataset.frame(scenario, timestamp)

@@ -37,6 +37,19 @@ MAP_METHODS = ("ego", "fcooper", "coff_noenh", "coff")  # fuse already-encoded m
 TRAINABLE_METHODS = ("ego", "early", "fcooper", "coff_noenh", "coff")  # produce one fused map
 
 
+# Each method's shipped weights (coff/weights/<name>), trained with that fusion in the loop; late
+# fusion runs the ego detector on every agent.
+METHOD_WEIGHTS = {"ego": "ego", "late": "ego", "early": "early", "fcooper": "fcooper",
+                  "coff_noenh": "coff_noenh", "coff": "coff"}
+
+
+def trained_alignment(weights) -> str:
+    """The sender alignment the weights were trained with ("features" when their config does not say)."""
+    from coff.model.detector import trained_fusion
+
+    return str(trained_fusion(weights).get("align", "features"))
+
+
 def check_method(method: str, allowed: Sequence[str] = METHODS) -> None:
     if method not in allowed:
         raise ValueError(f"unknown or unsupported fusion method {method!r} here; choose from {tuple(allowed)}")
@@ -184,8 +197,14 @@ class CooperativeInference:
     @classmethod
     def from_weights(cls, weights: str = "default", cfg: FusionConfig | None = None,
                      device: str | None = None, score_threshold: float = 0.1) -> "CooperativeInference":
-        """Load ``coff.model.detector.load_detector(weights)`` and wrap it."""
+        """Load ``coff.model.detector.load_detector(weights)`` and wrap it.
+
+        Without ``cfg``, the alignment is the one the weights were trained with (their config's
+        ``fusion.align``) and every other constant the paper's.
+        """
         device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        if cfg is None:
+            cfg = FusionConfig(align=trained_alignment(weights))
         return cls(load_detector(weights, device=device), cfg, device, score_threshold)
 
     def __call__(self, frame: CoopFrame, method: str = "coff") -> Detections:

@@ -24,6 +24,8 @@ from coff.model.voxelize import PillarVoxelizer
 __all__ = ["CooperativeDetector", "HeadOutput", "load_detector", "WEIGHTS_DIR"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+# "default" is the F-Cooper (maxout) detector trained with aligned points (docs/training.md).
+WEIGHT_ALIASES = {"default": "fcooper"}
 
 
 class CooperativeDetector(nn.Module):
@@ -105,7 +107,8 @@ def resolve_weights(path_or_name: str | Path) -> tuple[Path, Path]:
     if path.suffix == ".safetensors":
         beside = path.with_suffix(".yaml")
         return path, beside if beside.is_file() else path.parent / "config.yaml"
-    return WEIGHTS_DIR / f"{path_or_name}.safetensors", WEIGHTS_DIR / f"{path_or_name}.yaml"
+    name = WEIGHT_ALIASES.get(str(path_or_name), str(path_or_name))
+    return WEIGHTS_DIR / f"{name}.safetensors", WEIGHTS_DIR / f"{name}.yaml"
 
 
 def trained_fusion(path_or_name: str | Path) -> dict:
@@ -118,7 +121,7 @@ def trained_fusion(path_or_name: str | Path) -> dict:
 
 
 def load_detector(path_or_name: str | Path = "default", device: str | torch.device = "cpu") -> CooperativeDetector:
-    """Shipped weights by name ("default" = coff/weights/default.*) or a checkpoint; eval mode."""
+    """Shipped weights by name (coff/weights/<name>.*, "default" = "fcooper") or a checkpoint; eval mode."""
     from safetensors.torch import load_file
 
     weights, config = resolve_weights(path_or_name)

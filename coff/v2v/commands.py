@@ -58,7 +58,7 @@ def _common(p: argparse.ArgumentParser, default_listen: list[str], default_conne
     p.add_argument("--connect", nargs="*", default=default_connect, help="Zenoh endpoints to connect to")
     p.add_argument("--key-expr", default=DEFAULT_KEY_TEMPLATE, help="key template with {scenario} and {cav}")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
-    p.add_argument("--weights", default="default", help="detector weights name or checkpoint")
+    p.add_argument("--weights", default="maxout_features", help="detector weights name or checkpoint (trained with features alignment: the wire carries sender-frame maps)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--log-level", default="INFO")
 

@@ -90,7 +90,7 @@ class SenderConfig:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     frames: int | None = None
     clock: str = "wall"
-    weights: str = "default"
+    weights: str = "maxout_features"  # the wire carries sender-frame maps: weights trained with align "features"
     device: str = "cpu"
     key_template: str = DEFAULT_KEY_TEMPLATE
     wait_subscriber_s: float = 30.0  # replay starts once a receiver listens (or after this)
@@ -152,7 +152,7 @@ class ReceiverConfig:
     connect: list[str] = field(default_factory=list)
     frames: int | None = None
     clock: str = "wall"
-    weights: str = "default"
+    weights: str = "maxout_features"  # the wire carries sender-frame maps: weights trained with align "features"
     device: str = "cpu"
     score_threshold: float = 0.1
     key_template: str = DEFAULT_KEY_TEMPLATE

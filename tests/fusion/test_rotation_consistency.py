@@ -91,7 +91,7 @@ def shift_x(metres: float) -> np.ndarray:
 def setup():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    detector = load_detector("default")
+    detector = load_detector("maxout_features")
     cfg = SimConfig(scenario="parking", lidar="hdl64", n_senders=0, n_frames=1, seed=2024, index=5, split="test")
     points = next(iter(simulate_scenario(cfg))).receiver.points
     fmap = _encode(detector, points)

@@ -70,7 +70,7 @@ def _offline(world, stamp: str, senders: list[int]):
     frame.agents = [by_id[world["cavs"][0]]] + [by_id[s] for s in senders]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        detector = load_detector("default")
+        detector = load_detector("maxout_features")
     return detect_frame(detector, frame, "coff", FusionConfig(), score_threshold=SCORE_THRESHOLD)
 
 

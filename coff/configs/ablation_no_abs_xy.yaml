@@ -1,3 +1,4 @@
+# Ablation: finetune.yaml without the points' absolute x, y in the pillar features (docs/results.md).
 model:
   grid:
     x_range:
@@ -39,10 +40,11 @@ model:
   dir_weight: 0.2
   dir_offset: 0.7853981633974483
   name: pillars
+  absolute_xy: false
 train:
   batch_size: 2
   epochs: 20
-  steps: 1000
+  steps: null
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -52,8 +54,8 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 500
-  val_frames: 50
-  ckpt_every: 200
+  val_every: 100
+  val_frames: 24
+  ckpt_every: 50
   log_every: 10
   num_workers: 0

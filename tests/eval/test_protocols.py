@@ -1,0 +1,51 @@
+"""Evaluation protocols: which detector runs each method, with the alignment it was trained with."""
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from coff.eval.experiments import EvalConfig, build_variants
+from coff.eval.protocols import load_weight_set
+from coff.fusion.config import FusionConfig
+from coff.model.config import save_config
+from coff.model.detector import CooperativeDetector
+from coff.train.synthetic import tiny_model_config
+
+
+def _save(folder, align: str, seed: int):
+    torch.manual_seed(seed)
+    cfg = tiny_model_config()
+    det = CooperativeDetector(cfg)
+    folder.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in det.state_dict().items()}, str(folder / "model.safetensors"))
+    save_config(folder / "config.yaml", cfg, fusion=FusionConfig(align=align).to_dict(), method=folder.name)
+
+
+def test_per_method_uses_each_methods_weights_and_alignment(tmp_path):
+    for k, (name, align) in enumerate({"ego": "features", "early": "features", "fcooper": "points",
+                                       "coff_noenh": "points", "coff": "features"}.items()):
+        _save(tmp_path / name, align, k)
+    weights, context = load_weight_set("per-method", weights_dir=tmp_path)
+    assert weights.key("late") == "ego" and weights.key("coff") == "coff"
+    assert weights.align == {"ego": "features", "early": "features", "fcooper": "points",
+                             "coff_noenh": "points", "coff": "features"}
+    ids = {k: d.model_id for k, d in weights.detectors.items()}
+    assert len(set(ids.values())) == 5  # five different detectors
+    variants = {v.name: v for v in build_variants(FusionConfig(), EvalConfig(), weights)}
+    assert variants["fcooper"].fusion.align == "points" and variants["fcooper"].weights == "fcooper"
+    assert variants["coff_y3"].weights == "coff" and variants["fcooper_s1"].weights == "fcooper"
+    assert variants["late"].weights == "ego"
+    assert context["protocol"] == "per-method" and context["weights"]["fcooper"]["align"] == "points"
+    forced, _ = load_weight_set("per-method", weights_dir=tmp_path, align="features")
+    assert set(forced.align.values()) == {"features"}
+
+
+def test_paper_protocol_runs_one_extractor_for_every_method(tmp_path):
+    _save(tmp_path / "one", "points", 0)
+    _save(tmp_path / "trained", "points", 1)
+    weights, _ = load_weight_set("paper", weights=tmp_path / "one", trained_weights=tmp_path / "trained")
+    assert {weights.key(m) for m in ("ego", "late", "early", "fcooper", "coff")} == {"default"}
+    assert weights.key("coff_trained") == "trained"
+    without, _ = load_weight_set("paper", weights=tmp_path / "one", trained_weights="none")
+    assert "coff_trained" not in without.method_key
+    with pytest.raises(ValueError, match="protocol"):
+        load_weight_set("best-of")
