@@ -39,6 +39,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--scenarios-per-row", type=int, default=36, help="scenes per scenario kind (1-3 senders in turn)")
     p.add_argument("--frames", type=int, default=3, help="frames per scene")
     p.add_argument("--protocols", nargs="+", default=["per-method", "paper"], choices=("per-method", "paper"))
+    p.add_argument("--studies", action="store_true",
+                   help="also run the Y / X sensitivity and 1-3 sender studies (3x slower; the demo has them)")
     _common(p)
     p.set_defaults(func=cmd_reproduce)
 
@@ -143,6 +145,7 @@ def cmd_reproduce(args) -> int:
     start = time.perf_counter()
     data = args.data or args.out / "data"
     make_demo_data(data, "test", args.seed, args.scenarios_per_row, args.frames)
+    args.no_studies = args.no_studies or not args.studies
     summaries = {}
     for protocol in args.protocols:
         args.protocol = protocol

@@ -736,6 +736,13 @@ def receiver_visible(records: Sequence[FrameRecord], min_points: int = RECEIVER_
     return out
 
 
+def _by_heading(records: Sequence[FrameRecord], main: Sequence[str], cfg: EvalConfig) -> dict:
+    """AP / recall per bin of the senders' relative heading, for the methods that use senders."""
+    from coff.eval.heading import ap_by_relative_heading  # heading.py builds on this module
+
+    return {m: ap_by_relative_heading(records, m, cfg) for m in main if m != "ego"}
+
+
 def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, context: dict | None = None) -> dict:
     """The metrics.json document (docs/report-format.md)."""
     records = run.records
@@ -783,6 +790,7 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
         "counts": _protocol_block(records),
         "methods": methods,
         "significance": intervals["significance"],
+        "by_relative_heading": _by_heading(records, main, cfg),
         "ego_receiver_visible": {"min_receiver_points": RECEIVER_MIN_POINTS,
                                  **by_scenario(receiver_visible(records), "ego", cfg)},
         "improvement_coff_over_fcooper_pct": improvement,

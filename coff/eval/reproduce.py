@@ -66,6 +66,17 @@ def comparison_table(summary: dict) -> str:
     return _table(["a − b", "scenario", "ΔAP (points)", "95 % interval", "significant"], rows)
 
 
+def heading_table(summary: dict) -> str:
+    """AP@0.5 per bin of the senders' largest relative heading (frames with senders only)."""
+    by = summary.get("by_relative_heading", {})
+    methods = [m for m in METHOD_ORDER if m in by]
+    if not methods:
+        return ""
+    bins = by[methods[0]]
+    rows = [[b["label"], str(b["frames"])] + [_pct(by[m][k]["ap"]) for m in methods] for k, b in enumerate(bins)]
+    return _table(["|relative heading|", "frames", *methods], rows)
+
+
 def targets(summary: dict) -> dict:
     """The issue's targets on one protocol's summary: value, and whether it is met."""
     out = {}
@@ -125,7 +136,8 @@ def write_reproduce_report(summaries: dict[str, dict], out: Path) -> Path:
                                           for k, v in weights.items()) + ".", "",
                   "### AP@0.5, all ranges", "", metric_table(summary, "ap"), "",
                   "### Recall@0.5, all ranges", "", metric_table(summary, "recall"), "",
-                  "### Paired differences", "", comparison_table(summary), ""]
+                  "### Paired differences", "", comparison_table(summary), "",
+                  "### AP@0.5 by the senders' heading relative to the receiver", "", heading_table(summary), ""]
         found = targets(summary)
         all_targets[protocol] = found
         lines += ["### Targets", "", _table(["target", "measured", "verdict"], _target_rows(found)), ""]

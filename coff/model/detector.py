@@ -102,13 +102,16 @@ def weights_hash(path: str | Path) -> str:
 def resolve_weights(path_or_name: str | Path) -> tuple[Path, Path]:
     """A shipped name, a checkpoint dir or a .safetensors file -> (weights, config yaml)."""
     path = Path(path_or_name)
+    name = WEIGHT_ALIASES.get(str(path_or_name), str(path_or_name))
+    shipped = WEIGHTS_DIR / f"{name}.safetensors"
+    if path.parent == Path(".") and not path.suffix and shipped.is_file():
+        return shipped, shipped.with_suffix(".yaml")  # a shipped name wins over a same-named folder (./coff)
     if path.is_dir():
         return path / "model.safetensors", path / "config.yaml"
     if path.suffix == ".safetensors":
         beside = path.with_suffix(".yaml")
         return path, beside if beside.is_file() else path.parent / "config.yaml"
-    name = WEIGHT_ALIASES.get(str(path_or_name), str(path_or_name))
-    return WEIGHTS_DIR / f"{name}.safetensors", WEIGHTS_DIR / f"{name}.yaml"
+    return shipped, shipped.with_suffix(".yaml")
 
 
 def trained_fusion(path_or_name: str | Path) -> dict:
