@@ -39,8 +39,14 @@ def load_weight_set(protocol: str = "per-method", weights: str | Path = PAPER_WE
             sources["trained"] = trained_weights
             method_key[TRAINED] = "trained"
     else:
-        sources = {name: weights_path(name, weights_dir) for name in sorted(set(METHOD_WEIGHTS.values()))}
-        method_key = dict(METHOD_WEIGHTS)
+        sources, method_key = {}, {}
+        for method, name in METHOD_WEIGHTS.items():
+            source = weights_path(name, weights_dir)
+            # Methods whose weights are the same file share one detector (encoded once per frame).
+            same = next((k for k, v in sources.items() if Path(v).resolve() == Path(source).resolve()), None)
+            if same is None:
+                sources[name] = source
+            method_key[method] = same or name
     detectors = {key: load_detector(src, device=device) for key, src in sources.items()}
     aligns = {key: align or trained_alignment(src) for key, src in sources.items()}
     context = {"protocol": protocol,
