@@ -11,7 +11,7 @@ model:
     - 1.0
     cell: 0.4
     stride: 2
-  split: extractor
+  split: backbone
   extractor_channels: 64
   extractor_layers: 1
   absolute_xy: true
@@ -46,11 +46,11 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 1500
-  lr: 0.002
+  steps: 500
+  lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
-  pct_start: 0.4
+  pct_start: 0.1
   grad_clip: 10.0
   seed: 0
   augment: true
