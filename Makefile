@@ -32,6 +32,9 @@ bench: $(STAMP)
 	$(BIN)/python bench/fusion.py --weights default
 	$(BIN)/python bench/v2v.py --data $(BENCH_DATA) --split test --frames 4
 	$(BIN)/python bench/encoding_ap.py --data $(BENCH_DATA) --split test
+	$(BIN)/python bench/split.py --weights backbone=fcooper_backbone extractor=fcooper --frames 6 --threads 2
+	$(BIN)/python bench/equivariance.py --weights maxout_features --frames 6 --pivot origin
+	$(BIN)/python bench/stats.py
 
 clean:
 	rm -rf $(VENV) report build *.egg-info $(BENCH_DATA)

@@ -70,6 +70,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iou", choices=("bev", "3d"), default="bev")
     p.add_argument("--no-studies", action="store_true", help="skip the Y / X sensitivity and 1-3 sender studies")
     p.add_argument("--max-frames", type=int)
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals (0: none)")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
 
 
@@ -79,6 +80,7 @@ def _configs(args):
 
     fusion_cfg = FusionConfig.from_yaml(args.fusion_config) if getattr(args, "fusion_config", None) else FusionConfig()
     cfg = EvalConfig(min_points=args.min_points, iou=getattr(args, "iou", "bev"),
+                     bootstrap=getattr(args, "bootstrap", 1000),
                      sensitivity=not getattr(args, "no_studies", False),
                      senders_study=not getattr(args, "no_studies", False))
     return fusion_cfg, cfg
@@ -134,7 +136,8 @@ def cmd_demo(args) -> int:
     data = args.data or args.out / "data"
     make_demo_data(data, "test", args.seed, args.scenarios_per_row, args.frames)
     _evaluate(args, data, "test")
-    print(f"demo finished in {time.perf_counter() - start:.0f} s")
+    print(f"demo finished in {time.perf_counter() - start:.0f} s. Its {args.scenarios_per_row * 3 * args.frames} frames "
+          "are too few to rank close methods: `make reproduce` (coff reproduce) runs the 324-frame comparison.")
     return 0
 
 

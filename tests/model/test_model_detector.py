@@ -13,15 +13,6 @@ from coff.model.voxelize import PillarVoxelizer
 from coff.train.synthetic import synthetic_frames, tiny_model_config
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # The shared 2-core CPU is oversubscribed during tests: one thread avoids OpenMP spin waits.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _det(**overrides) -> CooperativeDetector:
     torch.manual_seed(0)
     return CooperativeDetector(tiny_model_config(**overrides))

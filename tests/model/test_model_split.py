@@ -3,27 +3,13 @@ import numpy as np
 import pytest
 import torch
 
-from coff.model.detector import CooperativeDetector
 from coff.model.voxelize import PillarVoxelizer
 from coff.train.synthetic import synthetic_frames, tiny_model_config
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def _det(**overrides) -> CooperativeDetector:
-    torch.manual_seed(0)
-    return CooperativeDetector(tiny_model_config(**overrides))
-
-
-def test_extractor_split_runs_rpn_after_fusion_and_trains():
-    det = _det(split="extractor", extractor_channels=8)
-    assert det.rpn is not None and _det().rpn is None
+def test_extractor_split_runs_rpn_after_fusion_and_trains(make_detector):
+    det = make_detector(split="extractor", extractor_channels=8)
+    assert det.rpn is not None and make_detector().rpn is None
     frames = synthetic_frames(2, seed=3)
     maps = det.encode_batch([torch.from_numpy(f.receiver.points) for f in frames])  # exchanged map
     assert maps.shape[1] == det.cfg.channels and maps.shape[2:] == det.cfg.grid.map_shape
@@ -35,8 +21,8 @@ def test_extractor_split_runs_rpn_after_fusion_and_trains():
         assert p.grad is not None and p.grad.abs().sum() > 0
 
 
-def test_extractor_map_is_zero_far_from_points():
-    det = _det(split="extractor", extractor_channels=8).eval()
+def test_extractor_map_is_zero_far_from_points(make_detector):
+    det = make_detector(split="extractor", extractor_channels=8).eval()
     points = torch.tensor([[5.0, 0.2, -1.0, 0.5], [5.1, 0.3, -0.5, 0.5]])
     with torch.no_grad():
         m = det.encode(points)
@@ -49,10 +35,10 @@ def test_extractor_map_is_zero_far_from_points():
     assert occupied.any() and float(torch.hypot(xs - 5.05, ys - 0.25).max()) <= 2.5 * cell
 
 
-def test_without_absolute_xy_a_whole_pillar_shift_shifts_the_pseudo_image():
+def test_without_absolute_xy_a_whole_pillar_shift_shifts_the_pseudo_image(make_detector):
     """Known answer: with offsets only, moving the cloud by k pillars moves the PFN output by k cells."""
     cfg = tiny_model_config(absolute_xy=False)
-    det = _det(absolute_xy=False).eval()
+    det = make_detector(absolute_xy=False).eval()
     g = cfg.grid
     rng = np.random.default_rng(0)
     # Points well inside the grid, pillar-aligned shift of 3 columns and 2 rows (z, intensity unchanged).
