@@ -11,7 +11,7 @@ model:
     - 1.0
     cell: 0.4
     stride: 2
-  split: backbone
+  split: extractor
   extractor_channels: 64
   extractor_layers: 1
   absolute_xy: true
@@ -46,7 +46,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 500
+  steps: 300
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
