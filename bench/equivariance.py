@@ -39,7 +39,7 @@ import torch
 
 from coff.data.types import Detections
 from coff.eval.experiments import KINDS, EvalConfig, counted_gt
-from coff.eval.metrics import FrameEval, evaluate, match_frame
+from coff.eval.metrics import FrameEval, box_agreement, evaluate
 from coff.fusion.warp import warp_to_receiver
 from coff.geometry.boxes import transform_boxes
 from coff.geometry.grid import BEVGrid
@@ -126,23 +126,11 @@ def turned_variants(detector, points: np.ndarray, T: np.ndarray, mode: str) -> t
     return via_map, via_boxes
 
 
-def yaw_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """|a - b| in degrees, modulo 180 (a box and its 180-degree turn are the same rectangle)."""
-    d = np.degrees(np.asarray(a) - np.asarray(b))
-    return np.abs((d + 90.0) % 180.0 - 90.0)
-
-
 def compare(ref: Detections, cand: Detections, region: np.ndarray) -> dict:
     """Match reference boxes (score >= REF_SCORE, ``region`` mask over ``ref``) with candidate boxes."""
-    keep = (ref.scores >= REF_SCORE) & region
-    rb, rs = ref.boxes[keep], ref.scores[keep]
-    m = match_frame(cand.boxes, cand.scores, rb, iou_threshold=IOU)
-    hit = m.gt_pred >= 0
-    cb, cs = cand.boxes[m.gt_pred[hit]], cand.scores[m.gt_pred[hit]]
-    return {"ref": int(len(rb)), "matched": int(hit.sum()),
-            "centre": np.hypot(*(rb[hit, :2] - cb[:, :2]).T).tolist(),
-            "yaw": yaw_error_deg(rb[hit, 6], cb[:, 6]).tolist(),
-            "score": np.abs(rs[hit] - cs).tolist()}
+    a = box_agreement(ref, cand, region, REF_SCORE, IOU)
+    return {"ref": a.ref, "matched": a.matched, "centre": a.centre_m.tolist(), "yaw": a.yaw_deg.tolist(),
+            "score": a.score.tolist()}
 
 
 def _mean(values) -> str:

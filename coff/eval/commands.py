@@ -104,10 +104,9 @@ def cmd_eval(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from coff.eval.calibrate import run_calibration
-
     import dataclasses
 
+    from coff.eval.calibrate import run_calibration
     from coff.fusion.pipeline import trained_alignment
 
     fusion_cfg, cfg = _configs(args)

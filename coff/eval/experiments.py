@@ -25,8 +25,8 @@ from coff.data.types import CoopFrame, Detections
 from coff.eval import bandwidth, metrics
 from coff.fusion.config import FusionConfig
 from coff.fusion.late import late_fusion
-from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, receiver_grid_views,
-                                  select_senders, sender_clouds)
+from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, points_tensors,
+                                  receiver_grid_views, select_senders, sender_clouds)
 from coff.geometry.boxes import points_in_boxes, transform_boxes
 from coff.geometry.conventions import NEAR_FAR_SPLIT_M
 from coff.geometry.grid import BEVGrid
@@ -271,21 +271,41 @@ def _device_of(detector) -> torch.device:
 
 @dataclass
 class EncodedFrame:
-    """One detector's maps of one frame: receiver first, then the selected senders in order."""
+    """One detector's maps of one frame: receiver first, then the selected senders in order.
 
-    maps: torch.Tensor  # (1 + K, C, H, W), each agent in its own frame (late fusion decodes these)
+    With ``align: points`` the senders' own-frame maps are needed only for late fusion and the
+    showcases, so they are encoded on first use (:meth:`own_maps`), not for every frame.
+    """
+
+    maps: torch.Tensor  # (1 + K, C, H, W) each agent in its own frame; (1, C, H, W) while ``pending``
     transforms: list[np.ndarray]  # K sender->receiver 4x4
     fusion: FusionConfig  # its align / resample decide how senders reach the receiver grid
+    detector: object
     aligned: torch.Tensor | None = None  # (K, C, H, W) senders encoded from aligned points (align: points)
+    pending: list[torch.Tensor] | None = None  # sender clouds not yet encoded in their own frame
     agent_detections: list[Detections] | None = None  # each agent's own detections (own frame)
     warped: torch.Tensor | None = None  # (K, C, H, W) sender maps in the receiver grid
     masks: torch.Tensor | None = None  # (K, H, W) overlap masks
+
+    def own_maps(self) -> torch.Tensor:
+        """(1 + K, C, H, W): the receiver and every sender encoded in its own frame."""
+        if self.pending:
+            with torch.no_grad():
+                self.maps = torch.cat([self.maps, self.detector.encode_batch(self.pending)])
+        self.pending = None
+        return self.maps
+
+    def agents_detected(self, score_threshold: float) -> list[Detections]:
+        """Each agent's own detections (its own frame), decoded once per frame."""
+        if self.agent_detections is None:
+            self.agent_detections = _decode(self.detector, self.own_maps(), self.fusion, score_threshold)
+        return self.agent_detections
 
     def fusion_inputs(self) -> torch.Tensor:
         """(1 + K, C, H, W): the receiver's map and the sender maps as :func:`fuse_maps` takes them."""
         if self.fusion.align == "points" and self.aligned is not None:
             return torch.cat([self.maps[:1], self.aligned])
-        return self.maps
+        return self.own_maps()
 
     def warp(self, grid: BEVGrid) -> tuple[torch.Tensor, torch.Tensor]:
         """Senders in the receiver grid, once per frame; every fusion variant reuses the result."""
@@ -296,18 +316,19 @@ class EncodedFrame:
 
 
 def encode_frame(detector, frame: CoopFrame, senders: Sequence[int], fusion_cfg: FusionConfig) -> EncodedFrame:
-    """Encode the receiver and the selected senders in one batch (and aligned senders if asked)."""
+    """Encode the receiver with the senders as fusion sees them (own frame, or aligned points) in one batch."""
     device = _device_of(detector)
     agents = [frame.agents[0]] + [frame.agents[i] for i in senders]
     transforms = [sender_to_receiver(a.pose, frame.receiver.pose) for a in agents[1:]]
-    as_tensors = lambda clouds: [torch.from_numpy(np.ascontiguousarray(c, dtype=np.float32)).to(device) for c in clouds]
+    own = points_tensors([a.points for a in agents], device)
+    if fusion_cfg.align == "points" and len(agents) > 1:
+        aligned = points_tensors(sender_clouds(agents[1:], transforms, detector.cfg.grid, fusion_cfg), device)
+        with torch.no_grad():
+            maps = detector.encode_batch(own[:1] + aligned)  # (1 + K, C, H, W)
+        return EncodedFrame(maps[:1], transforms, fusion_cfg, detector, aligned=maps[1:], pending=own[1:])
     with torch.no_grad():
-        maps = detector.encode_batch(as_tensors([a.points for a in agents]))  # (1 + K, C, H, W)
-        aligned = None
-        if fusion_cfg.align == "points" and len(agents) > 1:
-            aligned = detector.encode_batch(as_tensors(
-                sender_clouds(agents[1:], transforms, detector.cfg.grid, fusion_cfg)))  # (K, C, H, W)
-    return EncodedFrame(maps, transforms, fusion_cfg, aligned)
+        maps = detector.encode_batch(own)  # (1 + K, C, H, W)
+    return EncodedFrame(maps, transforms, fusion_cfg, detector)
 
 
 HEAD_BATCH = 4  # fused maps run through the head together (about 2x faster than one by one on CPU)
@@ -347,9 +368,7 @@ def box_level(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Sequen
     """Detections of late fusion (boxes merged) or early fusion (points merged, one more encode)."""
     used = _used(frame, senders, variant)
     if variant.method == "late":
-        if encoded.agent_detections is None:
-            encoded.agent_detections = _decode(detector, encoded.maps, variant.fusion, score_threshold)
-        dets = encoded.agent_detections
+        dets = encoded.agents_detected(score_threshold)
         return late_fusion(dets[0], [dets[1 + k] for k in used], [encoded.transforms[k] for k in used],
                            detector.cfg.grid, nms_iou=variant.fusion.nms_iou, max_boxes=variant.fusion.max_boxes)
     if variant.method == "early":
@@ -378,12 +397,12 @@ def run_variants(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Seq
     return out
 
 
-def payload_bytes(frame: CoopFrame, senders: Sequence[int], encoded: EncodedFrame, boxes_from: EncodedFrame,
-                  grid: BEVGrid) -> dict[str, int]:
+def payload_bytes(frame: CoopFrame, senders: Sequence[int], encoded: EncodedFrame,
+                  sender_detections: Sequence[Detections], grid: BEVGrid) -> dict[str, int]:
     """Bytes the receiver gets this frame, per payload kind, summed over the senders used.
 
     Maps are measured on ``encoded`` (the F-Cooper weights' sender maps, as sent), boxes on
-    ``boxes_from`` (the late-fusion weights' per-agent detections).
+    ``sender_detections`` (the late-fusion weights' per-sender detections).
     """
     out = {"early": sum(bandwidth.raw_points_bytes(len(frame.agents[i].points)) for i in senders)}
     for sender_map in encoded.fusion_inputs()[1:]:
@@ -391,8 +410,7 @@ def payload_bytes(frame: CoopFrame, senders: Sequence[int], encoded: EncodedFram
             out[name] = out.get(name, 0) + size
     for name in ("dense32", "dense16", "sparse16", "sparse32"):
         out.setdefault(name, 0)
-    dets = boxes_from.agent_detections[1:] if boxes_from.agent_detections is not None else []
-    out["late"] = sum(bandwidth.boxes_bytes(len(d)) for d in dets)
+    out["late"] = sum(bandwidth.boxes_bytes(len(d)) for d in sender_detections)
     out["n_senders"] = len(senders)
     return out
 
@@ -410,9 +428,7 @@ def _showcase(detector, frame: CoopFrame, kind: str, senders: Sequence[int], enc
 
     heatmaps = {"receiver": channel_max(encoded.maps[0]), "warped sender 1": channel_max(warped[0]),
                 "F-Cooper fused": channel_max(fcooper), "CoFF fused": channel_max(coff)}
-    if encoded.agent_detections is None:
-        encoded.agent_detections = _decode(detector, encoded.maps, fusion_cfg, score_threshold)
-    first = encoded.agent_detections[1]
+    first = encoded.agents_detected(score_threshold)[1]
     sender_only = Detections(transform_boxes(first.boxes, encoded.transforms[0]), first.scores)
     return Showcase(frame, kind, list(senders), dict(record.detections), sender_only, record.gt_boxes,
                     heatmaps, masks.any(dim=0).cpu().numpy())
@@ -440,12 +456,10 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
             record.detections[name] = dets
             if infos:
                 record.infos[name] = [_info_dict(i) for i in infos]
-    late_key = weights.key("late")  # its agents' own detections give the boxes' bytes
-    enc = encoded[late_key]
-    if enc.agent_detections is None:
-        enc.agent_detections = _decode(detectors[late_key], enc.maps, fusion_cfg, cfg.cache_score_threshold)
-    record.payload_bytes = payload_bytes(frame, senders, encoded[weights.key("fcooper")], enc, grid)
-    record.sender_yaw_deg = [float(np.degrees(yaw_of(T))) for T in enc.transforms]
+    late = encoded[weights.key("late")]  # its agents' own detections give the boxes' bytes
+    record.payload_bytes = payload_bytes(frame, senders, encoded[weights.key("fcooper")],
+                                         late.agents_detected(cfg.cache_score_threshold)[1:], grid)
+    record.sender_yaw_deg = [float(np.degrees(yaw_of(T))) for T in late.transforms]
     return record, encoded, senders
 
 

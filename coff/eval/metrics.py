@@ -273,3 +273,33 @@ def gt_filter(gt_boxes: np.ndarray, points_any_agent: np.ndarray, grid: BEVGrid,
     if len(points_any_agent) != len(gt_boxes):
         raise ValueError(f"gt_filter: {len(points_any_agent)} point counts for {len(gt_boxes)} boxes")
     return grid.contains(gt_boxes[:, :2]) & (points_any_agent >= min_points)
+
+
+@dataclass
+class BoxAgreement:
+    """How well candidate detections reproduce reference ones (per matched reference box)."""
+
+    ref: int  # reference boxes compared (score >= the threshold, inside the region)
+    centre_m: np.ndarray  # (matched,) centre distance, m
+    yaw_deg: np.ndarray  # (matched,) |yaw difference| modulo 180 (a box and its half-turn are one rectangle)
+    score: np.ndarray  # (matched,) |score difference|
+
+    @property
+    def matched(self) -> int:
+        return len(self.centre_m)
+
+
+def box_agreement(ref: Detections, cand: Detections, region: np.ndarray | None = None, min_score: float = 0.5,
+                  iou_threshold: float = 0.5) -> BoxAgreement:
+    """Match the reference boxes (score >= ``min_score``, ``region`` mask over ``ref``) with ``cand``
+    as if they were GT (greedy, by candidate score) and measure the matched pairs' differences."""
+    keep = ref.scores >= min_score
+    if region is not None:
+        keep &= region
+    rb, rs = ref.boxes[keep], ref.scores[keep]
+    hit_of = match_frame(cand.boxes, cand.scores, rb, iou_threshold=iou_threshold).gt_pred
+    hit = hit_of >= 0
+    cb, cs = cand.boxes[hit_of[hit]], cand.scores[hit_of[hit]]
+    yaw = np.degrees(rb[hit, 6] - cb[:, 6])
+    return BoxAgreement(int(len(rb)), np.hypot(*(rb[hit, :2] - cb[:, :2]).T),
+                        np.abs((yaw + 90.0) % 180.0 - 90.0), np.abs(rs[hit] - cs))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from coff.eval.experiments import METHODS, TRAINED, WeightSet
+from coff.eval.experiments import WeightSet, paper_weights
 from coff.fusion.pipeline import METHOD_WEIGHTS, trained_alignment
 from coff.model.detector import load_detector
 
@@ -34,10 +34,8 @@ def load_weight_set(protocol: str = "per-method", weights: str | Path = PAPER_WE
         raise ValueError(f"--protocol must be one of {PROTOCOLS}, got {protocol!r}")
     if protocol == "paper":
         sources = {"default": weights}
-        method_key = {m: "default" for m in METHODS}
         if trained_weights not in (None, "none"):
             sources["trained"] = trained_weights
-            method_key[TRAINED] = "trained"
     else:
         sources, method_key = {}, {}
         for method, name in METHOD_WEIGHTS.items():
@@ -49,8 +47,13 @@ def load_weight_set(protocol: str = "per-method", weights: str | Path = PAPER_WE
             method_key[method] = same or name
     detectors = {key: load_detector(src, device=device) for key, src in sources.items()}
     aligns = {key: align or trained_alignment(src) for key, src in sources.items()}
+    if protocol == "paper":
+        weight_set = paper_weights(detectors["default"], detectors.get("trained"))
+        weight_set.align = aligns
+    else:
+        weight_set = WeightSet(detectors, method_key, aligns, protocol)
     context = {"protocol": protocol,
                "weights": {key: {"source": str(src), "model_id": detectors[key].model_id, "align": aligns[key],
                                  "split": detectors[key].cfg.split} for key, src in sources.items()},
-               "method_weights": method_key}
-    return WeightSet(detectors, method_key, aligns, protocol), context
+               "method_weights": weight_set.method_key}
+    return weight_set, context

@@ -129,7 +129,8 @@ def _device_of(detector: torch.nn.Module) -> torch.device:
     return next(detector.parameters()).device
 
 
-def _points_tensors(clouds: Sequence[np.ndarray], device) -> list[Tensor]:
+def points_tensors(clouds: Sequence[np.ndarray], device) -> list[Tensor]:
+    """(N, 4) float32 clouds as tensors on ``device``, as the encoder takes them."""
     return [torch.from_numpy(np.ascontiguousarray(c, dtype=np.float32)).to(device) for c in clouds]
 
 
@@ -145,7 +146,7 @@ def fuse_frame_with_info(detector, frame: CoopFrame, method: str,
         merged = merge_points(receiver.points, [s.points for s in senders], transforms)
         return detector.encode(torch.from_numpy(merged).to(device)), []  # (C, H, W)
     clouds = [receiver.points] + sender_clouds(senders, transforms, detector.cfg.grid, cfg)
-    maps = detector.encode_batch(_points_tensors(clouds, device))  # (1 + K, C, H, W)
+    maps = detector.encode_batch(points_tensors(clouds, device))  # (1 + K, C, H, W)
     return fuse_maps(maps[0], list(maps[1:]), transforms, detector.cfg.grid, method, cfg)
 
 
@@ -169,7 +170,7 @@ def detect_frame_with_info(detector, frame: CoopFrame, method: str, cfg: FusionC
         return _decode(detector, fused[None], cfg, score_threshold)[0], infos
     receiver, senders = frame.receiver, select_senders(frame, cfg)
     clouds = [a.points for a in [receiver] + senders]  # every agent detects in its own frame
-    maps = detector.encode_batch(_points_tensors(clouds, _device_of(detector)))  # (1 + K, C, H, W)
+    maps = detector.encode_batch(points_tensors(clouds, _device_of(detector)))  # (1 + K, C, H, W)
     per_agent = _decode(detector, maps, cfg, score_threshold)  # each in its own sensor frame
     merged = late_fusion(per_agent[0], per_agent[1:], sender_transforms(receiver, senders),
                          detector.cfg.grid, nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes)

@@ -180,3 +180,18 @@ def test_gt_filter():
     np.testing.assert_array_equal(gt_filter(gt, points, grid, min_points=0), [True, True, False, True, False])
     with pytest.raises(ValueError):
         gt_filter(gt, points[:3], grid)
+
+
+def test_box_agreement_known_answer():
+    from coff.data.types import Detections
+    from coff.eval.metrics import box_agreement
+
+    car = lambda x, yaw=0.0: [x, 0.0, -1.0, 4.0, 1.8, 1.5, yaw]
+    ref = Detections(np.array([car(10), car(20), car(30)]), np.array([0.9, 0.8, 0.3]))
+    # the first is found shifted 0.2 m and turned by 180 + 10 degrees, the second is missed,
+    # the third is below the reference score threshold and not compared
+    cand = Detections(np.array([car(10.2, np.pi + np.radians(10)), car(45)]), np.array([0.7, 0.6]))
+    a = box_agreement(ref, cand, min_score=0.5)
+    assert a.ref == 2 and a.matched == 1
+    np.testing.assert_allclose([a.centre_m[0], a.yaw_deg[0], a.score[0]], [0.2, 10.0, 0.2], atol=1e-9)
+    assert box_agreement(ref, cand, region=np.array([False, True, True])).matched == 0

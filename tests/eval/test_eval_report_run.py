@@ -219,7 +219,7 @@ def test_calibration_on_cached_maps(detector, tmp_path):
     cached = cache_frames(detector, frames, fusion_cfg, cfg, progress=False)
     # the cell-sparse cache rebuilds the encoder's maps exactly
     for frame, c in zip(frames, cached):
-        expected = ex.encode_frame(detector, frame, ex.selected_senders(frame, fusion_cfg), fusion_cfg).maps
+        expected = ex.encode_frame(detector, frame, ex.selected_senders(frame, fusion_cfg), fusion_cfg).own_maps()
         assert torch.equal(c.maps(), expected)
     result = calibrate(detector, cached, cached, fusion_cfg, cfg, rounds=1,
                        candidates={"y": (1.0, 3.0), "c1": (0.8,)}, progress=False)

@@ -50,7 +50,7 @@ import pytest
 import torch
 
 from coff.data.types import Detections
-from coff.eval.metrics import match_frame
+from coff.eval.metrics import box_agreement
 from coff.fusion.warp import warp_to_receiver
 from coff.geometry.boxes import transform_boxes
 from coff.geometry.transforms import invert, transform_points
@@ -127,16 +127,10 @@ def _region(boxes: np.ndarray, T: np.ndarray, grid, pivot) -> np.ndarray:
 
 
 def _compare(ref: Detections, cand: Detections, region: np.ndarray) -> dict:
-    keep = (ref.scores >= REF_SCORE) & region
-    rb, rs = ref.boxes[keep], ref.scores[keep]
-    m = match_frame(cand.boxes, cand.scores, rb, iou_threshold=IOU)
-    hit = m.gt_pred >= 0
-    cb, cs = cand.boxes[m.gt_pred[hit]], cand.scores[m.gt_pred[hit]]
-    yaw = np.degrees(rb[hit, 6] - cb[:, 6])
-    return {"ref": len(rb), "matched": int(hit.sum()), "share": hit.sum() / max(len(rb), 1),
-            "centre": float(np.mean(np.hypot(*(rb[hit, :2] - cb[:, :2]).T))) if hit.any() else math.nan,
-            "yaw": float(np.mean(np.abs((yaw + 90.0) % 180.0 - 90.0))) if hit.any() else math.nan,
-            "score": float(np.mean(np.abs(rs[hit] - cs))) if hit.any() else math.nan}
+    a = box_agreement(ref, cand, region, REF_SCORE, IOU)
+    mean = lambda v: float(np.mean(v)) if a.matched else math.nan
+    return {"ref": a.ref, "matched": a.matched, "share": a.matched / max(a.ref, 1),
+            "centre": mean(a.centre_m), "yaw": mean(a.yaw_deg), "score": mean(a.score)}
 
 
 def test_zero_turn_reproduces_the_unturned_boxes_exactly(setup):
