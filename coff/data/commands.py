@@ -1,18 +1,18 @@
-"""``coff show``: draw one cooperative frame of an OPV2V-layout dataset as a BEV PNG."""
+"""``coff show``: draw one cooperative frame of any dataset coff reads as a BEV PNG."""
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from coff.data.opv2v import OPV2VDataset
+from coff.data.datasets import add_dataset_arguments, dataset_from_args
 from coff.data.render import render_frame
 
 
 def add_commands(subparsers) -> None:
     """Register ``coff show``."""
     show = subparsers.add_parser("show", help="draw one frame (points, GT, agents) as a BEV PNG",
-                                 description="Draw one frame of an OPV2V-layout dataset in the receiver's frame.")
-    show.add_argument("root", type=Path, help="dataset root (holds train/ validate/ test/)")
+                                 description="Draw one frame (OPV2V, V2XSet, V2V4Real or KITTI) in the receiver's frame.")
+    show.add_argument("root", type=Path, help="dataset root (holds train/ validate/ test/, or KITTI's training/)")
     show.add_argument("--split", default="test", help="split folder (default: test)")
     show.add_argument("--scenario", default=None, help="scenario name (default: the first)")
     show.add_argument("--frame", default="0",
@@ -21,6 +21,7 @@ def add_commands(subparsers) -> None:
     show.add_argument("--range", dest="view_range", type=float, default=None,
                       help="half-width of the view in metres (default: fit objects and agents)")
     show.add_argument("--out", type=Path, default=Path("frame.png"), help="output PNG (default: frame.png)")
+    add_dataset_arguments(show)
     show.set_defaults(func=run_show)
 
 
@@ -40,7 +41,7 @@ def resolve_timestamp(timestamps: list[str], frame: str) -> str:
 
 def run_show(args: argparse.Namespace) -> int:
     """Read the frame named by the arguments and write its PNG."""
-    dataset = OPV2VDataset(args.root, args.split, max_senders=args.max_senders)
+    dataset = dataset_from_args(args, args.root, args.split, max_senders=args.max_senders)
     scenarios = dataset.scenarios()
     if not scenarios:
         raise ValueError(f"no scenarios under {args.root / args.split}")

@@ -6,20 +6,37 @@ camera's y axis.  The LiDAR-frame box is centre ``inv(Tr_velo_to_cam) @ inv(R0_r
 z)`` with size ``(l, w, h)`` and ``yaw = -ry - pi/2`` (wrapped): the camera's y axis points down, so
 a rotation about it is the negative of one about the LiDAR's z, and ry = 0 heads along camera x =
 LiDAR -y.  The frame has a single agent whose pose is the identity (world = LiDAR frame).
+
+The labels only cover the front camera's image, so a frame whose calib file exists carries
+``camera`` (:class:`coff.data.types.CameraView`): the LiDAR -> pixel matrix ``P2 @ R0_rect @
+Tr_velo_to_cam`` (3 x 4), the image size and the 2D rects (label fields 4..7, ``x1 y1 x2 y2``) of
+the ``DontCare`` labels, regions where the benchmark ignores detections (see
+:mod:`coff.geometry.camera`).  The image size is read from the header of ``image_2/<id>.png``
+when that file exists (no image decoding), else it is KITTI's usual 1242 x 375 (the image sizes
+of KITTI object vary slightly, about 1224..1242 x 370..376, so give the images where it matters).
+
+Layout: ``ROOT/training/{velodyne,calib,label_2,image_2}/<id>.*`` and ``ROOT/testing/...``
+(no ``label_2``); :class:`KittiDataset` reads one such split folder.
 """
 from __future__ import annotations
 
 import math
+import struct
+import warnings
 from pathlib import Path
+from typing import Iterator, NamedTuple
 
 import numpy as np
 
 from coff.data.errors import DataError
-from coff.data.types import AgentObservation, CoopFrame, GroundTruth
+from coff.data.types import AgentObservation, CameraView, CoopFrame, GroundTruth
 from coff.geometry.conventions import wrap_angle
 from coff.geometry.transforms import transform_points
 
 DONT_CARE = "DontCare"
+SCENARIO = "kitti"  # the one scenario name of a KITTI dataset
+DEFAULT_IMAGE_SIZE = (1242, 375)  # (width, height) of most KITTI object images, used without image_2/<id>.png
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def read_velodyne(path: str | Path) -> np.ndarray:
@@ -67,17 +84,35 @@ def read_calib(path: str | Path) -> dict[str, np.ndarray]:
     return calib
 
 
+class KittiLabels(NamedTuple):
+    """What :func:`read_labels` returns (unpacks as ``boxes, kinds, dontcare``)."""
+
+    boxes: np.ndarray  # (N, 7) LiDAR-frame boxes of the kept classes
+    kinds: list[str]  # (N,) their KITTI class names (as in the file: "Car", "Van", ...)
+    dontcare: np.ndarray  # (K, 4) float64 image rects x1, y1, x2, y2 of the DontCare labels
+
+
 def read_labels(path: str | Path, calib: dict[str, np.ndarray],
-                classes: tuple[str, ...] | None = None) -> tuple[np.ndarray, list[str]]:
-    """``label_2/*.txt`` -> (N, 7) LiDAR-frame boxes and their class names (DontCare dropped)."""
+                classes: tuple[str, ...] | None = None) -> KittiLabels:
+    """``label_2/*.txt`` -> LiDAR-frame boxes and class names (DontCare and other classes dropped),
+    and the DontCare 2D rects (fields 4..7; kept whatever ``classes`` is)."""
     path = Path(path)
     try:
         lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
     except OSError as err:
         raise DataError(path, None, f"cannot read label file: {err}") from err
-    kinds, rows = [], []
+    kinds, rows, dontcare = [], [], []
     for number, parts in enumerate(lines, start=1):
-        if parts[0] == DONT_CARE or (classes is not None and parts[0] not in classes):
+        if parts[0] == DONT_CARE:
+            if len(parts) < 8:
+                raise DataError(path, f"line {number}",
+                                f"DontCare needs the 2D box (fields 4..7), got {len(parts)} fields")
+            try:
+                dontcare.append([float(v) for v in parts[4:8]])
+            except ValueError as err:
+                raise DataError(path, f"line {number}", f"not numbers: {err}") from err
+            continue
+        if classes is not None and parts[0] not in classes:
             continue
         if len(parts) < 15:
             raise DataError(path, f"line {number}", f"expected 15 fields, got {len(parts)}")
@@ -86,7 +121,40 @@ def read_labels(path: str | Path, calib: dict[str, np.ndarray],
         except ValueError as err:
             raise DataError(path, f"line {number}", f"not numbers: {err}") from err
         kinds.append(parts[0])
-    return camera_labels_to_lidar(np.array(rows, dtype=np.float64).reshape(-1, 7), calib), kinds
+    boxes = camera_labels_to_lidar(np.array(rows, dtype=np.float64).reshape(-1, 7), calib)
+    return KittiLabels(boxes, kinds, np.array(dontcare, dtype=np.float64).reshape(-1, 4))
+
+
+def lidar_to_image(calib: dict[str, np.ndarray], path: str | Path = "calib") -> np.ndarray:
+    """(3, 4) LiDAR -> left colour camera pixel matrix ``P2 @ R0_rect @ Tr_velo_to_cam``.
+
+    ``path`` only names the calib file in the :class:`DataError` raised when it has no ``P2``.
+    """
+    if "P2" not in calib:
+        raise DataError(path, "P2", "missing from calib file (needed for the camera's field of view)")
+    return calib["P2"] @ calib["R0_rect"] @ calib["Tr_velo_to_cam"]
+
+
+def read_png_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of a PNG from its IHDR chunk (bytes 16..24, big-endian), without decoding it."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as err:
+        raise DataError(path, None, f"cannot read image: {err}") from err
+    if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise DataError(path, None, "not a PNG file (no PNG signature / IHDR header)")
+    width, height = struct.unpack(">II", head[16:24])
+    if width == 0 or height == 0:
+        raise DataError(path, "IHDR", f"image size {width} x {height}")
+    return int(width), int(height)
+
+
+def image_size(root: str | Path, frame_id: str) -> tuple[int, int]:
+    """(width, height) of ``root/image_2/<frame_id>.png`` when it exists, else :data:`DEFAULT_IMAGE_SIZE`."""
+    path = Path(root) / "image_2" / f"{frame_id}.png"
+    return read_png_size(path) if path.exists() else DEFAULT_IMAGE_SIZE
 
 
 def camera_labels_to_lidar(labels: np.ndarray, calib: dict[str, np.ndarray]) -> np.ndarray:
@@ -100,37 +168,94 @@ def camera_labels_to_lidar(labels: np.ndarray, calib: dict[str, np.ndarray]) -> 
     return np.column_stack([centre_velo, l, w, h, yaw])
 
 
-class KittiDataset:
-    """Frames of a KITTI object split folder (``velodyne/``, ``calib/``, optional ``label_2/``)."""
+def looks_like_kitti(folder: str | Path) -> bool:
+    """True when ``folder`` has a ``velodyne/`` folder holding ``.bin`` files (a KITTI split folder)."""
+    velodyne = Path(folder) / "velodyne"
+    return velodyne.is_dir() and any(velodyne.glob("*.bin"))
 
-    def __init__(self, root: str | Path, classes: tuple[str, ...] | None = ("Car", "Van", "Truck")):
-        self.root, self.classes = Path(root), classes
-        velodyne = self.root / "velodyne"
+
+class KittiDataset:
+    """Frames of a KITTI object split folder, with the interface of :class:`coff.data.opv2v.OPV2VDataset`.
+
+    ``split`` given: reads ``root/<split>/`` (KITTI's ``training`` / ``testing``); else ``root``
+    itself is the split folder (``velodyne/``, ``calib/``, optional ``label_2/`` and ``image_2/``).
+    The dataset is one scenario, ``"kitti"``, whose timestamps are the frame ids (sorted) and whose
+    only agent is cav 0.  ``on_error="skip"`` makes iteration skip unreadable frames (warning),
+    ``"raise"`` raises :class:`DataError`.
+    """
+
+    def __init__(self, root: str | Path, split: str | None = None,
+                 classes: tuple[str, ...] | None = ("Car", "Van", "Truck"), on_error: str = "raise"):
+        if on_error not in ("raise", "skip"):
+            raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+        self.root, self.split, self.classes, self.on_error = Path(root), split, classes, on_error
+        self.split_dir = self.root if split is None else self.root / split
+        if split is not None and not self.split_dir.is_dir():
+            raise DataError(self.split_dir, None, f"split folder {split!r} not found under {self.root}")
+        velodyne = self.split_dir / "velodyne"
         if not velodyne.is_dir():
             raise DataError(velodyne, None, "KITTI velodyne folder not found")
         self.ids = sorted(p.stem for p in velodyne.glob("*.bin"))
+
+    def scenarios(self) -> list[str]:
+        """``["kitti"]``: the whole split is one scenario."""
+        return [SCENARIO]
+
+    def _check_scenario(self, scenario: str) -> None:
+        if scenario != SCENARIO:
+            raise KeyError(f"unknown scenario {scenario!r}; have {self.scenarios()}")
+
+    def timestamps(self, scenario: str) -> list[str]:
+        """The frame ids (``velodyne/*.bin`` stems), sorted."""
+        self._check_scenario(scenario)
+        return list(self.ids)
+
+    def cav_ids(self, scenario: str) -> list[int]:
+        """``[0]``: a KITTI frame has one agent."""
+        self._check_scenario(scenario)
+        return [0]
 
     def __len__(self) -> int:
         return len(self.ids)
 
     def __getitem__(self, i: int) -> CoopFrame:
-        return self.frame(self.ids[i])
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"frame index {i} out of range for {len(self)} frames")
+        return self.frame(SCENARIO, self.ids[i])
 
-    def frame(self, frame_id: str) -> CoopFrame:
+    def __iter__(self) -> Iterator[CoopFrame]:
+        for frame_id in self.ids:
+            try:
+                yield self.frame(SCENARIO, frame_id)
+            except DataError as err:
+                if self.on_error == "raise":
+                    raise
+                warnings.warn(f"skipped frame {SCENARIO}/{frame_id}: {err}", stacklevel=2)
+
+    def frame(self, scenario: str, timestamp: str) -> CoopFrame:
         """One KITTI sample as a single-agent CoopFrame (pose = identity, GT in the LiDAR frame)."""
-        return read_kitti_frame(self.root, frame_id, self.classes)
+        self._check_scenario(scenario)
+        return read_kitti_frame(self.split_dir, timestamp, self.classes)
 
 
 def read_kitti_frame(root: str | Path, frame_id: str, classes: tuple[str, ...] | None = None) -> CoopFrame:
-    """Read ``root/{velodyne,calib,label_2}/<frame_id>`` into a CoopFrame with one agent (id 0)."""
+    """Read ``root/{velodyne,calib,label_2,image_2}/<frame_id>`` into a CoopFrame with one agent (id 0).
+
+    The calib file is required when the label file exists; ``camera`` is set whenever the calib
+    file exists (with no DontCare rects when there is no label file, as in the test split).
+    """
     root = Path(root)
     points = read_velodyne(root / "velodyne" / f"{frame_id}.bin")
     label_path = root / "label_2" / f"{frame_id}.txt"
-    if label_path.exists():
-        calib = read_calib(root / "calib" / f"{frame_id}.txt")
-        boxes, kinds = read_labels(label_path, calib, classes)
-    else:  # the KITTI test split has no labels
-        boxes, kinds = np.zeros((0, 7)), []
+    calib_path = root / "calib" / f"{frame_id}.txt"
+    boxes, kinds, dontcare = np.zeros((0, 7)), [], np.zeros((0, 4))
+    camera = None
+    if label_path.exists() or calib_path.exists():
+        calib = read_calib(calib_path)
+        if label_path.exists():
+            boxes, kinds, dontcare = read_labels(label_path, calib, classes)
+        # else: the KITTI test split has no labels
+        camera = CameraView(lidar_to_image(calib, calib_path), image_size(root, frame_id), dontcare)
     agent = AgentObservation(cav_id=0, pose=np.identity(4), points=points)
     gt = GroundTruth(boxes=boxes, ids=np.arange(len(boxes)), kinds=[k.lower() for k in kinds])
-    return CoopFrame(scenario="kitti", timestamp=frame_id, agents=[agent], gt=gt)
+    return CoopFrame(scenario=SCENARIO, timestamp=frame_id, agents=[agent], gt=gt, camera=camera)

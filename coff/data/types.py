@@ -59,6 +59,38 @@ class GroundTruth:
 
 
 @dataclass
+class CameraView:
+    """The camera that bounds a frame's labels (KITTI): LiDAR -> pixel projection, image size, DontCare boxes.
+
+    ``projection @ [x, y, z, 1]`` of a LiDAR-frame point is ``(u * d, v * d, d)`` with ``(u, v)`` the
+    pixel and ``d`` the depth along the optical axis (see :mod:`coff.geometry.camera`).
+    """
+
+    # (3, 4) float64: pixel ~ projection @ [x, y, z, 1] of a LiDAR-frame point (P2 @ R0_rect @ Tr_velo_to_cam)
+    projection: np.ndarray
+    image_size: tuple[int, int]  # (width, height) pixels
+    dontcare: np.ndarray  # (K, 4) float64 image boxes x1, y1, x2, y2 of the DontCare labels
+
+    def __post_init__(self):
+        self.projection = np.asarray(self.projection, dtype=np.float64)
+        if self.projection.shape != (3, 4):
+            raise ValueError(f"CameraView: projection must be 3x4, got {self.projection.shape}")
+        if not np.all(np.isfinite(self.projection)):
+            raise ValueError("CameraView: projection has non-finite values")
+        try:
+            width, height = (int(v) for v in self.image_size)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"CameraView: image_size must be (width, height), got {self.image_size!r}") from err
+        if width <= 0 or height <= 0:
+            raise ValueError(f"CameraView: image_size must be positive, got {self.image_size!r}")
+        self.image_size = (width, height)
+        dontcare = np.asarray(self.dontcare, dtype=np.float64)
+        self.dontcare = dontcare.reshape(-1, 4) if dontcare.size == 0 else dontcare
+        if self.dontcare.ndim != 2 or self.dontcare.shape[1] != 4:
+            raise ValueError(f"CameraView: dontcare must be (K, 4) x1, y1, x2, y2, got {self.dontcare.shape}")
+
+
+@dataclass
 class CoopFrame:
     """All agents of one scenario at one timestamp; ``agents[0]`` is the receiver (ego)."""
 
@@ -66,6 +98,7 @@ class CoopFrame:
     timestamp: str
     agents: list[AgentObservation]
     gt: GroundTruth
+    camera: CameraView | None = None  # the camera bounding the labels (KITTI); None for other datasets
 
     @property
     def receiver(self) -> AgentObservation:
@@ -96,4 +129,12 @@ class Detections:
         return len(self.scores)
 
     def to_json(self) -> dict:
-        return {"boxes": self.boxes.round(4).tolist(), "scores": self.scores.round(5).tolist()}
+        # Full float64 precision: rounding creates artificial score ties and moves IoUs, so an
+        # evaluation of the written file would not reproduce one computed in memory.
+        return {"boxes": self.boxes.tolist(), "scores": self.scores.tolist()}
+
+    @classmethod
+    def from_json(cls, record: dict) -> "Detections":
+        """Inverse of :meth:`to_json` (exact: JSON floats round-trip float64)."""
+        return cls(np.asarray(record["boxes"], dtype=np.float64).reshape(-1, 7),
+                   np.asarray(record["scores"], dtype=np.float64))

@@ -265,11 +265,14 @@ def _plain(value):
 def run_calibration(data: Path, weights: str = "default", out: Path = Path("calib.yaml"), val_split: str = "validate",
                     test_split: str | None = "test", base: FusionConfig | None = None, cfg: EvalConfig | None = None,
                     rounds: int = 2, max_frames: int | None = None, device: str = "auto",
-                    progress: bool = True) -> tuple[CalibrationResult, Path]:
-    """``coff calibrate``: cache both splits' maps, search on validation, compare on test, write YAML."""
+                    progress: bool = True, format: str = "auto",
+                    ego: int | None = None) -> tuple[CalibrationResult, Path]:
+    """``coff calibrate``: cache both splits' maps, search on validation, compare on test, write YAML.
+
+    ``format`` / ``ego`` open the splits as :func:`coff.data.datasets.open_dataset` does."""
     import itertools
 
-    from coff.data.opv2v import OPV2VDataset
+    from coff.data.datasets import open_dataset
     from coff.eval.experiments import dataset_frames
     from coff.eval.report import resolve_device
     from coff.model.detector import load_detector
@@ -279,7 +282,7 @@ def run_calibration(data: Path, weights: str = "default", out: Path = Path("cali
     detector = load_detector(weights, device=resolve_device(device))
 
     def cached(split: str) -> list[CachedFrame]:
-        dataset = OPV2VDataset(data, split)
+        dataset = open_dataset(data, split, format=format, ego=ego)
         n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
         return cache_frames(detector, itertools.islice(dataset_frames(dataset), n), base, cfg, n, progress)
 

@@ -5,6 +5,10 @@ import argparse
 import time
 from pathlib import Path
 
+from coff.data.datasets import add_dataset_arguments
+
+GT_RULES = ("coff", "opencood")  # coff.eval.experiments.GT_RULES (not imported: keeps `coff --help` fast)
+
 
 def add_commands(subparsers) -> None:
     """Register eval, calibrate and demo."""
@@ -12,6 +16,10 @@ def add_commands(subparsers) -> None:
     p.add_argument("--data", required=True, type=Path, help="OPV2V-layout root")
     p.add_argument("--split", default="test")
     p.add_argument("--out", default=Path("report"), type=Path)
+    p.add_argument("--predictions", type=Path,
+                   help="score a folder of `coff detect` output (<scenario>/<timestamp>.json) instead of "
+                        "running the detectors; writes OUT/predictions_metrics.json")
+    add_dataset_arguments(p)
     _common(p)
     p.set_defaults(func=cmd_eval)
 
@@ -29,6 +37,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--max-frames", type=int, help="use at most this many frames per split")
     p.add_argument("--min-points", type=int, default=1)
     p.add_argument("--device", default="auto")
+    add_dataset_arguments(p)
     p.set_defaults(func=cmd_calibrate)
 
     p = subparsers.add_parser("reproduce", help="simulate the >= 300-frame test set, evaluate both protocols, "
@@ -67,6 +76,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="force the sender alignment (default: what each detector was trained with)")
     p.add_argument("--fusion-config", type=Path, help="FusionConfig YAML (e.g. from coff calibrate)")
     p.add_argument("--min-points", type=int, default=1, help="GT needs >= this many points in any agent (0: all cars)")
+    p.add_argument("--gt-rule", choices=GT_RULES, default="coff",
+                   help="which GT boxes count: coff (BEV centre in range, >= --min-points points) or opencood "
+                        "(all 8 corners inside the x, y, z range, no visibility test; docs/data-format.md)")
     p.add_argument("--iou", choices=("bev", "3d"), default="bev")
     p.add_argument("--no-studies", action="store_true", help="skip the Y / X sensitivity and 1-3 sender studies")
     p.add_argument("--max-frames", type=int)
@@ -79,7 +91,7 @@ def _configs(args):
     from coff.fusion.config import FusionConfig
 
     fusion_cfg = FusionConfig.from_yaml(args.fusion_config) if getattr(args, "fusion_config", None) else FusionConfig()
-    cfg = EvalConfig(min_points=args.min_points, iou=getattr(args, "iou", "bev"),
+    cfg = EvalConfig(min_points=args.min_points, iou=getattr(args, "iou", "bev"), gt_rule=getattr(args, "gt_rule", "coff"),
                      bootstrap=getattr(args, "bootstrap", 1000),
                      sensitivity=not getattr(args, "no_studies", False),
                      senders_study=not getattr(args, "no_studies", False))
@@ -92,13 +104,23 @@ def _evaluate(args, data: Path, split: str, out: Path | None = None) -> dict:
     fusion_cfg, cfg = _configs(args)
     summary, paths = evaluate_split(data, split, args.weights, out or args.out, args.trained_weights, fusion_cfg, cfg,
                                     args.device, args.max_frames, protocol=args.protocol,
-                                    weights_dir=args.weights_dir, align=args.align)
+                                    weights_dir=args.weights_dir, align=args.align,
+                                    format=getattr(args, "format", "auto"), ego=getattr(args, "ego", None))
     print(main_table(summary))
     print(f"wrote {paths['metrics']} and {paths['report']} ({len(paths) - 2} figures)")
     return summary
 
 
 def cmd_eval(args) -> int:
+    if args.predictions is not None:
+        from coff.eval.predictions import evaluate_predictions, predictions_table
+
+        _, cfg = _configs(args)
+        summary, path = evaluate_predictions(args.data, args.split, args.predictions, args.out, cfg,
+                                             format=args.format, ego=args.ego, max_frames=args.max_frames)
+        print(predictions_table(summary))
+        print(f"wrote {path}")
+        return 0
     _evaluate(args, args.data, args.split)
     return 0
 
@@ -113,7 +135,7 @@ def cmd_calibrate(args) -> int:
     fusion_cfg = dataclasses.replace(fusion_cfg, align=args.align or trained_alignment(args.weights))
     test_split = None if args.test_split == "none" else args.test_split
     result, path = run_calibration(args.data, args.weights, args.out, args.val_split, test_split, fusion_cfg, cfg,
-                                   args.rounds, args.max_frames, args.device)
+                                   args.rounds, args.max_frames, args.device, format=args.format, ego=args.ego)
     d = result.to_dict()
     print(f"validation AP: paper constants {d['validate_ap']['paper']:.4f} -> calibrated {d['validate_ap']['calibrated']:.4f}")
     print("calibrated: " + ", ".join(f"{k}={v:g}" for k, v in d["calibrated"].items()))

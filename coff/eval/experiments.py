@@ -27,7 +27,8 @@ from coff.fusion.config import FusionConfig
 from coff.fusion.late import late_fusion
 from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, points_tensors,
                                   receiver_grid_views, select_senders, sender_clouds)
-from coff.geometry.boxes import points_in_boxes, transform_boxes
+from coff.geometry.boxes import box_corners, points_in_boxes, transform_boxes
+from coff.geometry.camera import boxes_in_fov, dontcare_ignored
 from coff.geometry.conventions import NEAR_FAR_SPLIT_M
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import sender_to_receiver, yaw_of
@@ -39,6 +40,7 @@ SCENARIOS = (*KINDS, "all")
 BINS = ("near", "far")
 X_PARAMS = ("t1", "t2", "c1", "c2", "x_max")
 TRAINED = "coff_trained"
+GT_RULES = ("coff", "opencood")
 
 
 @dataclass
@@ -51,6 +53,7 @@ class EvalConfig:
     cache_score_threshold: float = 0.05  # detections kept per frame (AP runs over these)
     near_far_m: float = NEAR_FAR_SPLIT_M
     min_points: int = 1  # GT counts with >= this many points in any agent; 0 = every car in range
+    gt_rule: str = "coff"  # "coff": BEV centre in range + min_points; "opencood": all 8 corners in range (x, y, z)
     iou: str = "bev"  # "bev" or "3d"
     sensitivity: bool = True  # CoFF with Y = 1..5 and X constants scaled
     senders_study: bool = True  # 1, 2, 3 senders
@@ -67,6 +70,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.iou must be 'bev' or '3d', got {self.iou!r}")
         if self.min_points < 0:
             raise ValueError("EvalConfig.min_points must be >= 0")
+        if self.gt_rule not in GT_RULES:
+            raise ValueError(f"EvalConfig.gt_rule must be one of {GT_RULES}, got {self.gt_rule!r}")
         self.y_values = tuple(float(v) for v in self.y_values)
         self.x_scales = tuple(float(v) for v in self.x_scales)
         self.bins = {"near": (0.0, float(self.near_far_m)), "far": (float(self.near_far_m), math.inf)}
@@ -142,6 +147,7 @@ class FrameRecord:
     payload_bytes: dict[str, int] = field(default_factory=dict)  # payload kind -> bytes this frame
     sender_yaw_deg: list[float] = field(default_factory=list)  # each used sender's heading relative to the receiver
     gt_receiver_points: np.ndarray | None = None  # (M,) receiver's own points on each counted GT box
+    ignored: dict[str, np.ndarray] = field(default_factory=dict)  # variant -> (N,) in a DontCare region (KITTI)
 
 
 @dataclass
@@ -217,18 +223,55 @@ def visible_points(frame: CoopFrame) -> np.ndarray:
     counts = frame.gt.points_any_agent()
     if frame.gt.visibility or len(frame.gt.boxes) == 0:
         return counts
-    # No coff_visibility in the files (e.g. real OPV2V): count the points inside each box.
+    # No visibility in the files (real OPV2V, V2V4Real, KITTI): count the points inside each box.
     per_agent = [points_in_boxes(a.points, frame.gt.in_sensor_frame(a.pose)).sum(axis=1) for a in frame.agents]
     return np.max(np.stack(per_agent), axis=0)
 
 
 def _counted_mask(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Receiver-frame GT boxes, which of them count (in range, >= min_points), which are in range."""
+    """Receiver-frame GT boxes, which of them count, which are in range (by ``cfg.gt_rule``).
+
+    ``coff``: BEV centre inside the grid and >= ``min_points`` points in any agent.  ``opencood``:
+    all eight corners inside the grid's x, y and z ranges (OpenCOOD's ``mask_boxes_outside_range``
+    on the GT), no visibility test, so cars nobody sees count and trucks taller than the z range
+    never do.  A frame with a camera (KITTI) keeps only boxes in its field of view: its labels
+    cover nothing else.
+    """
     boxes = frame.gt_in_receiver_frame()
-    points = visible_points(frame)
-    in_range = grid.contains(boxes[:, :2]) if len(boxes) else np.zeros(0, dtype=bool)
-    keep = metrics.gt_filter(boxes, points, grid, min_points=cfg.min_points) if len(boxes) else in_range
+    if cfg.gt_rule == "opencood":
+        in_range = corners_in_range(boxes, grid)
+        keep = in_range.copy()
+    else:
+        in_range = grid.contains(boxes[:, :2]) if len(boxes) else np.zeros(0, dtype=bool)
+        keep = metrics.gt_filter(boxes, visible_points(frame), grid, min_points=cfg.min_points) if len(boxes) else in_range
+    if frame.camera is not None and len(boxes):
+        in_fov = boxes_in_fov(boxes, frame.camera)
+        in_range, keep = in_range & in_fov, keep & in_fov
     return boxes, keep, in_range
+
+
+def corners_in_range(boxes: np.ndarray, grid: BEVGrid) -> np.ndarray:
+    """(N,) boxes whose 8 corners all lie inside the grid's x, y, z ranges (bounds included)."""
+    if len(boxes) == 0:
+        return np.zeros(0, dtype=bool)
+    corners = box_corners(boxes)  # (N, 8, 3)
+    lo = np.array([grid.x_range[0], grid.y_range[0], grid.z_range[0]])
+    hi = np.array([grid.x_range[1], grid.y_range[1], grid.z_range[1]])
+    return np.all((corners >= lo) & (corners <= hi), axis=(1, 2))
+
+
+def camera_filtered(frame: CoopFrame, detections: Detections, cfg: EvalConfig) -> tuple[Detections, np.ndarray | None]:
+    """A camera-labelled frame (KITTI): the detections in its field of view, and which lie in DontCare.
+
+    Detections outside the image are dropped, as SECOND and PointPillars do before a KITTI
+    submission; those in a DontCare region are kept but flagged, so that unmatched they count as
+    neither true nor false positives (the KITTI benchmark's rule).
+    """
+    if frame.camera is None:
+        return detections, None
+    keep = boxes_in_fov(detections.boxes, frame.camera) if len(detections) else np.zeros(0, dtype=bool)
+    kept = Detections(detections.boxes[keep], detections.scores[keep])
+    return kept, dontcare_ignored(kept.boxes, frame.camera, cfg.iou_threshold)
 
 
 def counted_gt(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> tuple[np.ndarray, dict[str, int]]:
@@ -262,7 +305,8 @@ def nearest_subset(frame: CoopFrame, senders: Sequence[int], n: int) -> list[int
 
 
 def _subframe(frame: CoopFrame, agents: Sequence[int]) -> CoopFrame:
-    return CoopFrame(frame.scenario, frame.timestamp, [frame.agents[0]] + [frame.agents[i] for i in agents], frame.gt)
+    return CoopFrame(frame.scenario, frame.timestamp, [frame.agents[0]] + [frame.agents[i] for i in agents], frame.gt,
+                     camera=frame.camera)
 
 
 def _device_of(detector) -> torch.device:
@@ -453,7 +497,9 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
                 and (v.n_senders is None or v.n_senders <= len(senders))]
         for name, (dets, infos) in run_variants(detector, encoded[key], frame, senders, todo,
                                                 cfg.cache_score_threshold).items():
-            record.detections[name] = dets
+            record.detections[name], ignored = camera_filtered(frame, dets, cfg)
+            if ignored is not None:
+                record.ignored[name] = ignored
             if infos:
                 record.infos[name] = [_info_dict(i) for i in infos]
     late = encoded[weights.key("late")]  # its agents' own detections give the boxes' bytes
@@ -503,6 +549,9 @@ def run_experiments(weights, frames: Iterable[CoopFrame], fusion_cfg: FusionConf
             showcases.append(_showcase(weights.detectors[show_key], frame, record.kind, senders, encoded[show_key],
                                        record, weights.fusion_for(show_key, fusion_cfg), cfg.cache_score_threshold))
             shown[record.kind] = shown.get(record.kind, 0) + 1
+    if records and not any(r.n_senders for r in records):
+        notes.append("No frame has a sender (single-agent data such as KITTI): every cooperative method ran on "
+                     "the receiver alone, so the columns differ only by their weights.")
     return ExperimentRun(records, variants, showcases, weights.grid, time.perf_counter() - start, notes)
 
 
@@ -516,7 +565,8 @@ def _finite(value) -> float | None:
 
 def metric_frames(records: Sequence[FrameRecord], variant: str) -> list:
     """The records that have ``variant`` as the metrics module's per-frame inputs."""
-    return [metrics.FrameEval(r.detections[variant].boxes, r.detections[variant].scores, r.gt_boxes)
+    return [metrics.FrameEval(r.detections[variant].boxes, r.detections[variant].scores, r.gt_boxes,
+                              pred_ignore=r.ignored.get(variant))
             for r in records if variant in r.detections]
 
 
@@ -707,7 +757,8 @@ def bandwidth_summary(records: Sequence[FrameRecord], main: dict) -> dict:
     }
 
 
-def _protocol_block(records: Sequence[FrameRecord]) -> dict:
+def protocol_block(records: Sequence[FrameRecord]) -> dict:
+    """metrics.json ``counts``: frames, scenarios, LiDARs, senders and GT per scenario kind."""
     out = {}
     for kind in (*KINDS, "other"):
         rs = [r for r in records if r.kind == kind]
@@ -740,13 +791,15 @@ def receiver_visible(records: Sequence[FrameRecord], min_points: int = RECEIVER_
             continue  # no per-agent visibility in the files: the filter is undefined
         keep = r.gt_receiver_points >= min_points
         left_out = r.gt_boxes[~keep]
-        detections = {}
+        detections, ignored = {}, {}
         for name, d in r.detections.items():
             ignore = (bev_iou(d.boxes, left_out) >= iou_threshold).any(axis=1) if len(left_out) and len(d) \
                 else np.zeros(len(d), dtype=bool)
             detections[name] = Detections(d.boxes[~ignore], d.scores[~ignore])
+            if name in r.ignored:
+                ignored[name] = r.ignored[name][~ignore]
         out.append(dataclasses.replace(r, gt_boxes=r.gt_boxes[keep], gt_receiver_points=r.gt_receiver_points[keep],
-                                       detections=detections))
+                                       detections=detections, ignored=ignored))
     return out
 
 
@@ -801,8 +854,10 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
                    "ap": "all-point VOC interpolation over all scores >= cache_score_threshold, "
                          "detections sorted across the whole split",
                    "seconds": round(run.seconds, 1), "notes": run.notes},
-        "counts": _protocol_block(records),
+        "counts": protocol_block(records),
         "methods": methods,
+        "opencood_frame_order_ap": {m: _finite(metrics.frame_order_ap(metric_frames(records, m), cfg.iou_threshold,
+                                                                      cfg.iou)) for m in main},
         "significance": intervals["significance"],
         "by_relative_heading": _by_heading(records, main, cfg),
         "ego_receiver_visible": {"min_receiver_points": RECEIVER_MIN_POINTS,
@@ -868,7 +923,8 @@ def make_demo_data(root: Path, split: str = "test", seed: int = 2021, scenarios_
     bar = tqdm(total=len(configs) * frames, desc="simulate demo set", disable=not progress, unit="frame")
     for sim in configs:
         names.append(sim.name)
-        if read_protocol(root, split, sim.name).get("config") == sim.settings()["config"]:
+        if read_protocol(root, split, sim.name).get("config") == sim.settings()["config"] \
+                and any((Path(root) / split / sim.name).glob("coff_gt_*.yaml")):  # older coff wrote no GT file
             bar.update(frames)  # same settings already on disk: the seed makes it the same data
             continue
         for frame in simulate_scenario(sim):

@@ -14,16 +14,30 @@ with :func:`gt_filter`):
   pass serves every threshold.
 * **precision** = TP / (TP + FP) and **recall** = TP / GT at the score threshold.
 * **AP**: all-point interpolated (VOC 2010+) area under the precision/recall curve, with the
-  detections of the WHOLE split sorted by score together (never per frame: per-frame sorting is
-  the known OpenCOOD pitfall that inflates AP).  Detections with equal scores form one
+  detections of the WHOLE split sorted by score together.  Detections with equal scores form one
   threshold: the curve gets one point after the whole tie group, so AP does not depend on the
-  order of tied detections.
+  order of tied detections.  OpenCOOD's ``calculate_ap`` by default (without
+  ``--global_sort_detections``) instead concatenates the frames' score-sorted lists in frame order:
+  a frame's low-score false positives then come before the next frame's high-score true
+  positives, so the curve is not a precision/recall curve of any threshold and its AP depends on
+  the order of the frames.  It does not inflate AP, it mostly deflates it: on the 27-frame demo
+  set (``coff demo``, detections down to score 0.05) frame order gave 0.274 against the global
+  0.628 for F-Cooper, and 0.126 against 0.339 for ego.
+  :func:`frame_order_ap` computes it, so coff's numbers can be put beside OpenCOOD's.
 * **Distance bins** (``[lo, hi)`` metres of BEV distance from the receiver origin): matching is
   done once over all boxes, then counted per bin.  A GT belongs to the bin of its centre; a
   detection to the bin of its own centre (KITTI-style range evaluation).  In a bin, TP and FP
   count the bin's detections, GT counts the bin's GT boxes and recall = (bin GT matched by a
   detection above the threshold) / GT; this equals TP / GT except for the rare match that
   straddles a bin edge, and keeps recall <= 1.  Every bin's value is reported as ``gt_matched``.
+* **Ignored detections** (``FrameEval.pred_ignore``, e.g. KITTI's DontCare regions, see
+  :func:`coff.geometry.camera.dontcare_ignored`): matching is unchanged (ignored detections take
+  part in it, in score order); afterwards an ignored detection that matched no GT is dropped from
+  every count, curve and bin -- neither TP nor FP -- while one that matched a GT stays a TP (the
+  KITTI devkit's rule for DontCare).  The dropping happens in :func:`match_split`, so everything
+  built on its :class:`SplitMatches` (:func:`evaluate`, :func:`pr_curve`, :func:`by_distance`,
+  :func:`per_frame_recall`, :mod:`coff.eval.stats`) respects it; :func:`match_frame` itself
+  returns every detection.
 * **Empty cases**: no GT -> recall and AP are NaN (precision stays defined if there are
   detections: all are FP); no detections -> precision NaN, recall 0 and AP 0 (NaN if no GT either).
 """
@@ -53,6 +67,7 @@ class FrameEval:
     pred_boxes: np.ndarray  # (N, 7)
     pred_scores: np.ndarray  # (N,)
     gt_boxes: np.ndarray  # (M, 7)
+    pred_ignore: np.ndarray | None = None  # (N,) bool: dropped unless matched (see module docstring); None = none
 
     def __post_init__(self):
         self.pred_boxes = check_boxes(np.asarray(self.pred_boxes, dtype=np.float64).reshape(-1, 7))
@@ -60,11 +75,21 @@ class FrameEval:
         self.gt_boxes = check_boxes(np.asarray(self.gt_boxes, dtype=np.float64).reshape(-1, 7))
         if len(self.pred_scores) != len(self.pred_boxes):
             raise ValueError(f"FrameEval: {len(self.pred_scores)} scores for {len(self.pred_boxes)} boxes")
+        if self.pred_ignore is not None:
+            ignore = np.asarray(self.pred_ignore)
+            if ignore.size == 0:
+                ignore = ignore.astype(bool)
+            if ignore.dtype != np.bool_:
+                raise ValueError(f"FrameEval: pred_ignore must be bool, got {ignore.dtype}")
+            self.pred_ignore = ignore.reshape(-1)
+            if len(self.pred_ignore) != len(self.pred_scores):
+                raise ValueError(f"FrameEval: {len(self.pred_ignore)} ignore flags for {len(self.pred_scores)} boxes")
 
     @classmethod
-    def from_detections(cls, detections: Detections, gt_boxes: np.ndarray) -> "FrameEval":
+    def from_detections(cls, detections: Detections, gt_boxes: np.ndarray,
+                        pred_ignore: np.ndarray | None = None) -> "FrameEval":
         """Build from a :class:`coff.data.types.Detections` and the frame's filtered GT boxes."""
-        return cls(detections.boxes, detections.scores, gt_boxes)
+        return cls(detections.boxes, detections.scores, gt_boxes, pred_ignore)
 
 
 @dataclass
@@ -107,7 +132,10 @@ def match_frame(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.nd
 
 @dataclass
 class SplitMatches:
-    """Every detection and GT box of a split after per-frame matching, flattened across frames."""
+    """Every counted detection and GT box of a split after per-frame matching, flattened across frames.
+
+    Detections flagged ``pred_ignore`` that matched no GT are not in the ``det_*`` arrays.
+    """
 
     det_score: np.ndarray  # (D,)
     det_tp: np.ndarray  # (D,) bool
@@ -133,9 +161,11 @@ def match_split(frames: Sequence[FrameEval], iou_threshold: float = 0.5, iou: Io
         match = match_frame(frame.pred_boxes, frame.pred_scores, frame.gt_boxes, iou_threshold, iou)
         match_score = np.full(len(frame.gt_boxes), -np.inf)
         match_score[match.gt_matched] = frame.pred_scores[match.gt_pred[match.gt_matched]]
-        for key, value in (("score", frame.pred_scores), ("tp", match.is_tp),
-                           ("det_dist", _bev_distance(frame.pred_boxes)),
-                           ("det_frame", np.full(len(frame.pred_scores), index)),
+        # an ignored detection counts only if it matched a GT (then as a TP)
+        kept = slice(None) if frame.pred_ignore is None else (match.is_tp | ~frame.pred_ignore)
+        for key, value in (("score", frame.pred_scores[kept]), ("tp", match.is_tp[kept]),
+                           ("det_dist", _bev_distance(frame.pred_boxes[kept])),
+                           ("det_frame", np.full(len(frame.pred_scores[kept]), index)),
                            ("gt_dist", _bev_distance(frame.gt_boxes)),
                            ("gt_frame", np.full(len(frame.gt_boxes), index)), ("gt_score", match_score)):
             columns[key].append(value)
@@ -171,6 +201,22 @@ def _voc_ap(precision: np.ndarray, recall: np.ndarray) -> float:
     mpre = np.maximum.accumulate(mpre[::-1])[::-1]  # precision envelope: max to the right
     steps = np.nonzero(mrec[1:] != mrec[:-1])[0]
     return float(np.sum((mrec[steps + 1] - mrec[steps]) * mpre[steps + 1]))
+
+
+def frame_order_ap(frames: Sequence[FrameEval] | SplitMatches, iou_threshold: float = 0.5,
+                   iou: IouKind = "bev") -> float:
+    """AP as OpenCOOD's default ``calculate_ap`` computes it: per-frame score order, frames concatenated.
+
+    For comparison with published OpenCOOD numbers only; coff reports the global AP of :func:`evaluate`.
+    """
+    matches = _as_matches(frames, iou_threshold, iou)
+    n_gt = len(matches.gt_dist)
+    if n_gt == 0:
+        return math.nan
+    order = np.lexsort((-matches.det_score, matches.det_frame))  # frame by frame, by score within one
+    tp = np.cumsum(matches.det_tp[order])
+    fp = np.cumsum(~matches.det_tp[order])
+    return _voc_ap(tp / np.maximum(tp + fp, 1), tp / n_gt) if len(order) else 0.0
 
 
 def _curve(matches: SplitMatches, distance_range: DistanceRange) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:

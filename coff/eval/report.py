@@ -555,15 +555,16 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", ou
                    trained_weights: str | None = None, fusion_cfg=None, cfg: EvalConfig | None = None,
                    device: str = "auto", max_frames: int | None = None, progress: bool = True,
                    protocol: str = "per-method", weights_dir: Path | None = None,
-                   align: str | None = None) -> tuple[dict, dict]:
+                   align: str | None = None, format: str = "auto", ego: int | None = None) -> tuple[dict, dict]:
     """Load the protocol's weights, run every method on ``data/split``, write metrics.json, figures, report.md.
 
     ``protocol`` "per-method": each method on its own weights (``weights_dir`` or the shipped ones);
     "paper": ``weights`` for every method, ``trained_weights`` as the CoFF-trained column.
+    ``format`` / ``ego`` open the split as :func:`coff.data.datasets.open_dataset` does.
     """
     import itertools
 
-    from coff.data.opv2v import OPV2VDataset
+    from coff.data.datasets import open_dataset
     from coff.eval.experiments import dataset_frames, read_lidars, run_experiments, summarize
     from coff.eval.protocols import load_weight_set
     from coff.fusion.config import FusionConfig
@@ -571,7 +572,7 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", ou
     device = resolve_device(device)
     cfg = cfg or EvalConfig()
     fusion_cfg = fusion_cfg or FusionConfig()
-    dataset = OPV2VDataset(data, split)
+    dataset = open_dataset(data, split, format=format, ego=ego)
     if len(dataset) == 0:
         raise FileNotFoundError(f"no frames in {Path(data) / split}")
     weight_set, weights_context = load_weight_set(protocol, weights, trained_weights, weights_dir, device, align)

@@ -8,16 +8,19 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from coff.data.opv2v import OPV2VDataset
+from coff.data.datasets import add_dataset_arguments, dataset_from_args
+from coff.eval.experiments import EvalConfig
 from coff.fusion.config import FusionConfig
 from coff.fusion.pipeline import METHOD_WEIGHTS, METHODS, CooperativeInference, trained_alignment
+
+CACHE_SCORE_THRESHOLD = EvalConfig.cache_score_threshold  # the same detections coff eval scores
 
 
 def add_commands(subparsers) -> None:
     """Register ``coff detect``."""
     p = subparsers.add_parser("detect", help="cooperative detection over a dataset split -> per-frame JSON",
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--data", required=True, type=Path, help="OPV2V-layout root folder")
+    p.add_argument("--data", required=True, type=Path, help="dataset root (OPV2V layout, V2V4Real, V2XSet or KITTI)")
     p.add_argument("--split", default="test")
     p.add_argument("--method", default="coff", choices=METHODS)
     p.add_argument("--weights", help="shipped weights name, checkpoint dir or .safetensors "
@@ -27,17 +30,21 @@ def add_commands(subparsers) -> None:
     p.add_argument("--fusion-config", type=Path, default=None, help="FusionConfig YAML (default constants)")
     p.add_argument("--align", choices=("features", "points"),
                    help="sender alignment (default: the one the weights were trained with)")
-    p.add_argument("--score-threshold", type=float, default=0.1)
+    p.add_argument("--score-threshold", type=float, default=CACHE_SCORE_THRESHOLD,
+                   help="keep detections above this score (default: the one coff eval computes AP over)")
+    add_dataset_arguments(p)
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.set_defaults(func=run_detect)
 
 
-def prediction_record(frame, detections, infos, method: str, model_id: str) -> dict:
-    """The JSON written per frame (documented in docs/fusion.md)."""
+def prediction_record(frame, detections, infos, method: str, model_id: str, grid, score_threshold: float) -> dict:
+    """The JSON written per frame (documented in docs/fusion.md); ``coff eval --predictions`` reads it."""
+    from coff.eval.predictions import grid_record
+
     return {"frame": {"scenario": frame.scenario, "timestamp": frame.timestamp,
                       "receiver": int(frame.receiver.cav_id)},
-            "method": method, "model_id": model_id, **detections.to_json(),
-            "fusion": [info.to_json() for info in infos]}
+            "method": method, "model_id": model_id, "grid": grid_record(grid), "score_threshold": score_threshold,
+            **detections.to_json(), "fusion": [info.to_json() for info in infos]}
 
 
 def run_detect(args) -> int:
@@ -45,18 +52,20 @@ def run_detect(args) -> int:
     weights = args.weights or METHOD_WEIGHTS[args.method]
     cfg = FusionConfig.from_yaml(args.fusion_config) if args.fusion_config else FusionConfig()
     cfg = dataclasses.replace(cfg, align=args.align or trained_alignment(weights))
-    dataset = OPV2VDataset(args.data, args.split)
+    dataset = dataset_from_args(args, args.data, args.split)
     scenarios = [args.scenario] if args.scenario else dataset.scenarios()
     if args.scenario and args.scenario not in dataset.scenarios():
         raise ValueError(f"scenario {args.scenario!r} not in {args.data}/{args.split}: {dataset.scenarios()}")
     infer = CooperativeInference.from_weights(weights, cfg, args.device, args.score_threshold)
     jobs = [(s, t) for s in scenarios for t in dataset.timestamps(s)]
+    if not jobs:
+        raise FileNotFoundError(f"no frames to detect in {dataset.split_dir}")
     for scenario, timestamp in tqdm(jobs, desc=f"detect {args.method}", unit="frame"):
         frame = dataset.frame(scenario, timestamp)
         detections, infos = infer.with_info(frame, args.method)
         path = args.out / scenario / f"{timestamp}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(prediction_record(frame, detections, infos, args.method,
-                                                     infer.detector.model_id)))
+        path.write_text(json.dumps(prediction_record(frame, detections, infos, args.method, infer.detector.model_id,
+                                                     infer.detector.cfg.grid, args.score_threshold)))
     print(f"wrote {len(jobs)} prediction files to {args.out}")
     return 0

@@ -68,7 +68,10 @@ class LayoutParams:
 
 
 class _Ids:
-    """Vehicle ids: agents get the smallest ones so the receiver has the smallest cav_id."""
+    """Vehicle ids: agents get the smallest ones so the receiver has the smallest cav_id.
+
+    All ids have three digits, so OpenCOOD's string order of the cav folders is their numeric order.
+    """
 
     def __init__(self, rng: np.random.Generator, n_agents: int):
         self.base = int(rng.integers(100, 900))

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import yaml
 
+from coff.data.datasets import add_dataset_arguments, dataset_from_args
 from coff.model.config import DEFAULT_CONFIG_PATH
 
 
@@ -14,7 +15,8 @@ def add_commands(subparsers) -> None:
     p = subparsers.add_parser("train", help="train the detector (ego / early / intermediate fusion)",
                               description="Train a detector on an OPV2V-layout dataset. Single process, "
                                           "or DDP with: torchrun --nproc_per_node N -m coff.cli train ...")
-    p.add_argument("--data", required=True, type=Path, help="OPV2V-layout root (with train/ and validate/)")
+    p.add_argument("--data", required=True, type=Path,
+                   help="dataset root with train/ and validate/ (OPV2V layout, V2V4Real, V2XSet; KITTI training/)")
     p.add_argument("--fusion", default="fcooper", choices=("ego", "early", "fcooper", "coff", "coff_noenh"),
                    help="map the head is trained on (default fcooper = maxout)")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG_PATH,
@@ -33,12 +35,12 @@ def add_commands(subparsers) -> None:
     p.add_argument("--device", help="cpu / cuda (default: cuda if available)")
     p.add_argument("--threads", type=int, help="torch CPU threads (1 is faster on an oversubscribed CPU)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    add_dataset_arguments(p)
     p.set_defaults(func=run_train)
 
 
 def run_train(args: argparse.Namespace) -> int:
     """Load the configs and the data, then train."""
-    from coff.data.opv2v import OPV2VDataset
     from coff.fusion.config import FusionConfig
     from coff.model.config import load_config
     from coff.train.loop import train
@@ -59,8 +61,8 @@ def run_train(args: argparse.Namespace) -> int:
 
     if not (args.data / args.split).is_dir():
         raise FileNotFoundError(f"no {args.split}/ split under {args.data}")
-    frames = OPV2VDataset(args.data, args.split, max_senders=train_cfg.max_senders)
-    val = OPV2VDataset(args.data, args.val_split) if (args.data / args.val_split).is_dir() else None
+    frames = dataset_from_args(args, args.data, args.split, max_senders=train_cfg.max_senders)
+    val = dataset_from_args(args, args.data, args.val_split) if (args.data / args.val_split).is_dir() else None
     result = train(model_cfg, train_cfg, frames, args.out, fusion=args.fusion, fusion_cfg=fusion_cfg,
                    val_frames=val, resume=args.resume, init=args.init, device=args.device,
                    progress=not args.no_progress)

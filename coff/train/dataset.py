@@ -5,6 +5,7 @@ Item keys are ``(index, epoch)`` so that a frame's augmentation depends only on
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from typing import Sequence
@@ -13,6 +14,7 @@ import numpy as np
 import torch
 
 from coff.data.types import CoopFrame
+from coff.geometry.camera import points_in_fov
 from coff.geometry.grid import BEVGrid
 
 
@@ -30,11 +32,25 @@ class TrainFrames(torch.utils.data.Dataset):
 
     def __getitem__(self, key) -> CoopFrame:
         index, epoch = key if isinstance(key, tuple) else (key, 0)
-        frame = self.frames[index]
+        frame = camera_cropped(self.frames[index])
         if self._augment_frame is not None:
             rng = np.random.default_rng([self.seed, int(epoch), int(index)])
             frame = self._augment_frame(frame, rng)
         return frame
+
+
+def camera_cropped(frame: CoopFrame) -> CoopFrame:
+    """A camera-labelled frame (KITTI) keeps only the receiver's points in the image.
+
+    Its labels cover the camera's view alone: the cars outside it would teach the detector that
+    cars are background (SECOND and PointPillars crop KITTI the same way).
+    """
+    if frame.camera is None:
+        return frame
+    receiver = frame.receiver
+    kept = receiver.points[points_in_fov(receiver.points, frame.camera)]
+    agents = [dataclasses.replace(receiver, points=kept)] + frame.senders
+    return dataclasses.replace(frame, agents=agents)
 
 
 def _import_augment():

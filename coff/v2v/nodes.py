@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from coff.data.opv2v import OPV2VDataset, read_agent
+from coff.data.opv2v import OPV2VDataset
 from coff.data.types import AgentObservation
 from coff.fusion.config import FusionConfig
 from coff.fusion.pipeline import fuse_maps
@@ -53,11 +53,6 @@ class Clock:
 
 def _ms(seconds: float) -> float:
     return round(seconds * 1e3, 3)
-
-
-def _read_own_agent(dataset: OPV2VDataset, scenario: str, cav: int, timestamp: str) -> AgentObservation:
-    base = dataset.split_dir / scenario / str(cav) / timestamp
-    return read_agent(base.with_suffix(".pcd"), base.with_suffix(".yaml"))[0]
 
 
 def _timestamps(dataset: OPV2VDataset, scenario: str, cav: int, frames: int | None) -> list[str]:
@@ -114,7 +109,7 @@ def run_sender(cfg: SenderConfig) -> int:
         period = 1.0 / cfg.rate
         start = time.monotonic()
         for seq, stamp in enumerate(tqdm(stamps, desc=f"sender {cfg.cav}", unit="frame")):
-            agent = _read_own_agent(dataset, cfg.scenario, cfg.cav, stamp)
+            agent = dataset.agent(cfg.scenario, cfg.cav, stamp)
             gen_ns = clock.now(seq)  # capture: the points are available now
             t0 = time.perf_counter()
             fmap = _encode(detector, agent.points)  # (C, H, W)
@@ -252,7 +247,7 @@ def _make_checker(cfg: ReceiverConfig, detector, dataset, stamps: list[str]) -> 
     own_maps = {}
     if cfg.checks.value_bound is None:
         for stamp in stamps[:cfg.calib_frames]:
-            points = _read_own_agent(dataset, cfg.scenario, cfg.cav, stamp).points
+            points = dataset.agent(cfg.scenario, cfg.cav, stamp).points
             t0 = time.perf_counter()
             own_maps[stamp] = (_encode(detector, points), time.perf_counter() - t0)  # reused, with its time
         cfg.checks.value_bound = feature_bound(m for m, _ in own_maps.values())
@@ -274,7 +269,7 @@ def _wait_for_senders(transport: Transport, own_key: str, count: int, timeout_s:
 def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker: MessageChecker,
                    inbox: FrameInbox, index: int, stamp: str, own_map) -> dict:
     """One frame: own map, collect + check sender maps, fuse, detect; returns its stats line."""
-    receiver = _read_own_agent(dataset, cfg.scenario, cfg.cav, stamp)
+    receiver = dataset.agent(cfg.scenario, cfg.cav, stamp)
     t0 = time.perf_counter()
     if own_map is None:
         own_map = _encode(detector, receiver.points)  # (C, H, W)

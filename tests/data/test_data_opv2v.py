@@ -44,7 +44,7 @@ def test_round_trip_points_boxes_poses(tmp_path):
     assert dataset.scenarios() == ["town01"] and dataset.timestamps("town01") == ["000068", "000070"]
     assert len(dataset) == 2
     for original, back in zip(frames, dataset):
-        assert [a.cav_id for a in back.agents] == [5, 12, 40]  # receiver = smallest id
+        assert [a.cav_id for a in back.agents] == [12, 40, 5]  # OpenCOOD: folder names in string order
         by_id = {a.cav_id: a for a in original.agents}
         for agent in back.agents:
             src = by_id[agent.cav_id]
@@ -62,12 +62,14 @@ def test_round_trip_points_boxes_poses(tmp_path):
             assert np.array_equal(back.gt.visibility[cav_id], counts)
 
 
-def test_yaml_lists_other_cavs_but_not_itself(tmp_path):
+def test_yaml_lists_what_the_agent_sees_but_not_itself(tmp_path):
     frame = synthetic_frame(np.random.default_rng(1))
+    frame.gt.visibility[12][np.isin(frame.gt.ids, [5, 40])] = 3  # cav 12 sees both other CAVs
     write_frame(tmp_path, "test", frame)
     params = yaml.safe_load((tmp_path / "test/town01/12/000068.yaml").read_text())
-    assert 12 not in params["vehicles"] and {5, 40} <= set(params["vehicles"])
-    assert len(params["lidar_pose"]) == 6 and "coff_visibility" in params
+    seen = {int(o) for o, n in zip(frame.gt.ids, frame.gt.visibility[12]) if n > 0 and o != 12}
+    assert set(params["vehicles"]) == seen and {5, 40} <= seen
+    assert len(params["lidar_pose"]) == 6 and not any(k.startswith("coff_") for k in params)
 
 
 def test_single_agent_keeps_its_own_box(tmp_path):
@@ -79,7 +81,10 @@ def test_single_agent_keeps_its_own_box(tmp_path):
 
 def test_receiver_entry_wins_on_duplicate_ids(tmp_path):
     frame = synthetic_frame(np.random.default_rng(3), cav_ids=(1, 2))
+    for counts in frame.gt.visibility.values():
+        counts[:] = 1  # both list every object
     write_frame(tmp_path, "test", frame)
+    (tmp_path / "test/town01/coff_gt_000068.yaml").unlink()  # the GT then comes from the agents' lists
     sender_yaml = tmp_path / "test/town01/2/000068.yaml"
     params = yaml.safe_load(sender_yaml.read_text())
     oid = next(k for k in params["vehicles"] if k != 1)

@@ -195,3 +195,88 @@ def test_box_agreement_known_answer():
     assert a.ref == 2 and a.matched == 1
     np.testing.assert_allclose([a.centre_m[0], a.yaw_deg[0], a.score[0]], [0.2, 10.0, 0.2], atol=1e-9)
     assert box_agreement(ref, cand, region=np.array([False, True, True])).matched == 0
+
+
+# ----------------------------------------------------------------------------- ignored detections
+
+def ignored(dets, scores, gts, ignore):
+    return FrameEval(boxes(*dets), np.array(scores, dtype=np.float64), boxes(*gts), np.array(ignore, dtype=bool))
+
+
+def test_ignored_false_positive_is_dropped():
+    # sorted 0.9 FP, 0.8 TP, 0.7 TP (AP 2/3, precision 2/3, see above); ignoring the FP leaves a perfect split
+    dets, scores, gts = [car(50, 30), car(10), car(20, 5)], [0.9, 0.8, 0.7], [car(10), car(20, 5)]
+    plain = evaluate([frame(dets, scores, gts)])["all"]
+    res = evaluate([ignored(dets, scores, gts, [True, False, False])])["all"]
+    assert (plain["ap"], plain["fp"]) == (pytest.approx(2 / 3), 1)
+    assert res == {"precision": 1.0, "recall": 1.0, "ap": 1.0, "tp": 2, "fp": 0, "gt": 2, "gt_matched": 2}
+    precision, recall, thresholds = pr_curve([ignored(dets, scores, gts, [True, False, False])])
+    np.testing.assert_allclose(thresholds, [0.8, 0.7])
+    np.testing.assert_allclose(precision, [1.0, 1.0])
+    np.testing.assert_allclose(recall, [0.5, 1.0])
+
+
+def test_ignored_false_positive_in_the_middle():
+    # 0.9 TP, 0.8 FP, 0.7 TP: (P, R) = (1, .5) (.5, .5) (2/3, 1) -> AP 1/2 + 1/2 * 2/3 = 5/6; ignored FP -> AP 1
+    dets, scores, gts = [car(10), car(50, 30), car(20, 5)], [0.9, 0.8, 0.7], [car(10), car(20, 5)]
+    assert evaluate([frame(dets, scores, gts)])["all"]["ap"] == pytest.approx(5 / 6)
+    res = evaluate([ignored(dets, scores, gts, [False, True, False])], score_threshold=0.75)["all"]
+    assert res["ap"] == 1.0 and (res["tp"], res["fp"], res["precision"], res["recall"]) == (1, 0, 1.0, 0.5)
+    # the distance bins drop it too (it lies in the far bin)
+    curve = by_distance([ignored(dets, scores, gts, [False, True, False])], edges=(0, 30, 80))
+    np.testing.assert_array_equal(curve["fp"], [0, 0])
+    np.testing.assert_array_equal(curve["tp"], [2, 0])
+    curve_plain = by_distance([frame(dets, scores, gts)], edges=(0, 30, 80))
+    np.testing.assert_array_equal(curve_plain["fp"], [0, 1])
+
+
+def test_ignored_detection_that_matches_stays_tp():
+    dets, scores, gts = [car(50, 30), car(10), car(20, 5)], [0.9, 0.8, 0.7], [car(10), car(20, 5)]
+    only_tp_ignored = evaluate([ignored(dets, scores, gts, [False, True, True])])
+    assert only_tp_ignored == evaluate([frame(dets, scores, gts)])  # matched: counted as before
+    all_ignored = evaluate([ignored(dets, scores, gts, [True, True, True])])["all"]
+    assert (all_ignored["tp"], all_ignored["fp"], all_ignored["gt_matched"], all_ignored["ap"]) == (2, 0, 2, 1.0)
+    # matching itself is unchanged: an ignored detection still takes its GT first (higher score), and the
+    # lower-scored duplicate becomes an FP that counts
+    dup = ignored([car(10), car(10.2)], [0.9, 0.8], [car(10)], [True, False])
+    res = evaluate([dup])["all"]
+    assert (res["tp"], res["fp"]) == (1, 1)
+
+
+def test_ignore_none_equals_old_results_and_validation():
+    rng = np.random.default_rng(0)
+    frames, frames_false = [], []
+    for _ in range(8):
+        gts = [car(x, y) for x, y in zip(rng.uniform(2, 50, 4), rng.uniform(-15, 15, 4))]
+        dets = [[g[0] + rng.normal(0, 0.7), g[1], 0.0, 4.0, 2.0, 1.5, 0.0] for g in gts[:3]] + [car(60, -30)]
+        scores = rng.uniform(0.1, 1.0, len(dets)).round(1)  # some ties
+        frames.append(frame(dets, scores, gts))
+        frames_false.append(ignored(dets, scores, gts, [False] * len(dets)))
+    bins = ((0, 10), (10, 30), (30, 100))
+    assert evaluate(frames, bins=bins) == evaluate(frames_false, bins=bins)
+    for x, y in zip(pr_curve(frames), pr_curve(frames_false)):
+        np.testing.assert_array_equal(x, y)
+    for key, value in by_distance(frames).items():
+        np.testing.assert_array_equal(value, by_distance(frames_false)[key])
+    np.testing.assert_array_equal(per_frame_recall(frames), per_frame_recall(frames_false))
+    assert FrameEval(boxes(), [], boxes(), []).pred_ignore.shape == (0,)
+    with pytest.raises(ValueError, match="ignore flags"):
+        FrameEval(boxes(car(10)), [0.9], boxes(), np.array([True, False]))
+    with pytest.raises(ValueError, match="bool"):
+        FrameEval(boxes(car(10)), [0.9], boxes(), np.array([1]))
+
+
+def test_ignored_detections_dropped_in_bootstrap_stats():
+    from coff.eval import stats
+    from coff.data.types import Detections
+
+    dets, scores, gts = [car(10), car(50, 30), car(20, 5)], [0.9, 0.8, 0.7], [car(10), car(20, 5)]
+    frames = [ignored(dets, scores, gts, [False, True, False]), frame([car(30)], [0.6], [car(30)])]
+    sm = stats.sort_matches(match_split(frames))
+    assert len(sm.det_score) == 3 and sm.det_tp.all()
+    ci = stats.bootstrap_ci(frames, n_resamples=50)
+    assert ci["ap"] == evaluate(frames)["all"]["ap"] == 1.0
+    plain = stats.bootstrap_ci([frame(dets, scores, gts), frames[1]], n_resamples=0)
+    assert plain["ap"] < 1.0
+    built = FrameEval.from_detections(Detections(boxes(*dets), scores), boxes(*gts), np.array([False, True, False]))
+    assert evaluate([built]) == evaluate([frames[0]])
