@@ -35,6 +35,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/split.py --weights backbone=fcooper_backbone extractor=fcooper --frames 6 --threads 2
 	$(BIN)/python bench/equivariance.py --weights maxout_features --frames 6 --pivot origin
 	$(BIN)/python bench/stats.py
+	$(BIN)/python bench/formats.py --senders 2
 
 clean:
 	rm -rf $(VENV) report build *.egg-info $(BENCH_DATA)
