@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from coff.data.opv2v import write_frame
 from coff.data.pcd import write_pcd
 from coff.data.types import CoopFrame, GroundTruth
 from coff.geometry.boxes import world_box_to_opv2v, world_to_sensor_boxes
