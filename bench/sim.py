@@ -1,7 +1,8 @@
 """Simulator benchmark: frame time, peak memory, the paper's motivation statistic, points vs range.
 
-    .venv/bin/python bench/sim.py            # prints tables, writes docs/img/points_vs_range.png and
-                                              # the results block of docs/simulator.md
+    .venv/bin/python bench/sim.py                # prints the tables; writes the plot to bench_results/
+    .venv/bin/python bench/sim.py --write-docs   # also replaces docs/img/points_vs_range.png and the
+                                                  # results block of docs/simulator.md (tracked files)
 """
 from __future__ import annotations
 
@@ -115,7 +116,7 @@ def isolated_car(lidar: str) -> list[int]:
     return out
 
 
-def plot(curves: list[dict], isolated: dict[str, list[int]]) -> None:
+def plot(curves: list[dict], isolated: dict[str, list[int]], path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -130,16 +131,19 @@ def plot(curves: list[dict], isolated: dict[str, list[int]]) -> None:
     ax.set_ylabel("points on a vehicle (vehicles with >= 1 point)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    PLOT.parent.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(PLOT, dpi=110)
+    fig.savefig(path, dpi=110)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=4, help="scenes per scenario kind for timing")
     parser.add_argument("--stat-scenes", type=int, default=15, help="scenes per kind for the motivation statistic")
-    parser.add_argument("--no-write", action="store_true", help="print only; do not touch docs/")
+    parser.add_argument("--write-docs", action="store_true",
+                        help="replace the results block of docs/simulator.md and its plot (tracked files)")
+    parser.add_argument("--out", type=Path, default=Path("bench_results"),
+                        help="where the plot goes without --write-docs (default: bench_results/)")
     args = parser.parse_args()
 
     lines = [f"Machine: {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} CPU cores, "
@@ -176,9 +180,13 @@ def main() -> None:
                      f"{isolated['vlp16'][b]} | {h[0]} | {h[1]:.0f} | {h[2]:.0f} | {isolated['hdl64'][b]} |")
     report = "\n".join(lines)
     print(report)
-    if not args.no_write:
-        plot(curves, isolated)
+    if args.write_docs:
+        plot(curves, isolated, PLOT)
         _write_results(report)
+    else:
+        args.out.mkdir(parents=True, exist_ok=True)
+        plot(curves, isolated, args.out / PLOT.name)
+        print(f"wrote {args.out / PLOT.name} (docs/ untouched; --write-docs to update them)")
 
 
 def _write_results(report: str) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
 
 # (module, what it adds) in the order the data travels; a stage whose module is absent is skipped.
 _COMMAND_MODULES = (
@@ -35,12 +36,37 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one sub-command; anything a user can cause ends in one line on stderr, never a traceback.
+
+    Bad input (``ValueError``, coff's ``DataError``) and the file system (``OSError``: a missing,
+    read-only or full disk, a path that is a file) exit 2; Ctrl-C exits 130 after the command has
+    saved what it can (``coff train`` saves a checkpoint).  Anything else is a bug and keeps its
+    traceback.
+    """
     args = build_parser().parse_args(argv)
+    warnings.formatwarning = lambda message, *_: f"coff {args.command}: warning: {one_line(str(message))}\n"
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"coff {args.command}: error: {err}", file=sys.stderr)
+    except KeyboardInterrupt as err:
+        print(f"coff {args.command}: {one_line(str(err)) or 'interrupted'}", file=sys.stderr)
+        return 130
+    except ValueError as err:
+        print(f"coff {args.command}: error: {one_line(str(err))}", file=sys.stderr)
         return 2
+    except OSError as err:
+        print(f"coff {args.command}: error: {os_error_line(err)}", file=sys.stderr)
+        return 2
+
+
+def one_line(message: str) -> str:
+    """Multi-line messages (YAML marks, tensor shapes) folded into one line."""
+    return " ".join(message.split())
+
+
+def os_error_line(err: OSError) -> str:
+    """``<file>: <reason>`` for an OSError (the reason alone when it names no file)."""
+    reason = err.strerror or one_line(str(err))
+    return f"{err.filename}: {reason}" if err.filename else reason
 
 
 if __name__ == "__main__":

@@ -41,6 +41,10 @@ def resolve_timestamp(timestamps: list[str], frame: str) -> str:
 
 def run_show(args: argparse.Namespace) -> int:
     """Read the frame named by the arguments and write its PNG."""
+    if args.view_range is not None and not args.view_range > 0:
+        raise ValueError(f"--range must be a half-width > 0 metres, got {args.view_range:g}")
+    if args.max_senders is not None and args.max_senders < 0:
+        raise ValueError(f"--max-senders must be >= 0, got {args.max_senders}")
     dataset = dataset_from_args(args, args.root, args.split, max_senders=args.max_senders)
     scenarios = dataset.scenarios()
     if not scenarios:

@@ -323,7 +323,8 @@ class OPV2VDataset:
             raise DataError(self.split_dir, None, f"split folder {split!r} not found under {self.root}")
         self._cavs: dict[str, list[tuple[int, str]]] = {}  # scenario -> (cav id, folder name), receiver first
         self._timestamps: dict[str, list[str]] = {}
-        for scenario in sorted(p.name for p in self.split_dir.iterdir() if p.is_dir()):
+        # Hidden folders are not scenarios (coff simulate writes into ".<name>.partial" first).
+        for scenario in sorted(p.name for p in self.split_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
             self._index_scenario(scenario)
         if ego is not None and not self._timestamps:
             raise ValueError(f"--ego {ego}: no scenario under {self.split_dir} has a cav folder {ego}")

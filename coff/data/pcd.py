@@ -93,6 +93,8 @@ def _check_header(path: Path, header: dict[str, list[str]]) -> dict:
         columns.append((unique, np.dtype(_NUMPY_TYPES[kind.upper(), size]), count))
     if points < 0:
         raise DataError(path, "POINTS", f"negative point count {points}")
+    if "POINTS" in header and "WIDTH" in header and width * height != points:
+        raise DataError(path, "POINTS", f"POINTS {points} but WIDTH x HEIGHT = {width} x {height} = {width * height}")
     return {"columns": columns, "points": points, "encoding": encoding}
 
 
@@ -110,6 +112,9 @@ def _parse_data(path: Path, header: dict, body: bytes) -> np.ndarray:
         if len(body) < need:
             raise DataError(path, "DATA", f"truncated binary data: {len(body)} bytes for {n} points "
                                           f"of {dtype.itemsize} bytes ({need} needed)")
+        if len(body) - need >= dtype.itemsize:  # a stray newline is fine, whole extra points are not
+            raise DataError(path, "POINTS", f"the header says {n} points but the data holds "
+                                            f"{len(body) // dtype.itemsize}: reading only {n} would drop the rest")
         return np.frombuffer(body[:need], dtype)
     if header["encoding"] == "binary_compressed":
         return _parse_compressed(path, header["columns"], dtype, n, body)
@@ -152,7 +157,10 @@ def _parse_ascii(path: Path, columns: list, dtype: np.dtype, n: int, body: bytes
     if values.size < n * width:
         raise DataError(path, "DATA", f"truncated ascii data: {values.size} values for {n} points "
                                       f"x {width} columns")
-    values = values[:n * width].reshape(n, width)
+    if values.size > n * width:
+        raise DataError(path, "POINTS", f"the header says {n} points but the data holds {values.size // width}: "
+                                        f"reading only {n} would drop the rest")
+    values = values.reshape(n, width)
     table = np.empty(n, dtype)
     col = 0
     for name, dt, count in columns:

@@ -29,6 +29,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--align", choices=("features", "points"),
                    help="sender alignment (default: the one the weights were trained with)")
     p.add_argument("--out", default=Path("calib.yaml"), type=Path, help="FusionConfig YAML to write")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--val-split", default="validate")
     p.add_argument("--test-split", default="test", help="split on which paper and calibrated constants are compared "
                                                          "('none' to skip)")
@@ -41,7 +42,7 @@ def add_commands(subparsers) -> None:
     p.set_defaults(func=cmd_calibrate)
 
     p = subparsers.add_parser("reproduce", help="simulate the >= 300-frame test set, evaluate both protocols, "
-                                                 "write the report with 95% intervals")
+                                                 "write the report with 95%% intervals")
     p.add_argument("--out", default=Path("report/reproduce"), type=Path)
     p.add_argument("--data", type=Path, help="where the test set is simulated (default OUT/data)")
     p.add_argument("--seed", type=int, default=7000, help="test-set seed (never used in training)")
@@ -90,6 +91,12 @@ def _configs(args):
     from coff.eval.experiments import EvalConfig
     from coff.fusion.config import FusionConfig
 
+    if getattr(args, "max_frames", None) is not None and args.max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if getattr(args, "bootstrap", 0) < 0:
+        raise ValueError(f"--bootstrap must be >= 0 (0: no intervals), got {args.bootstrap}")
+    if args.min_points < 0:
+        raise ValueError(f"--min-points must be >= 0, got {args.min_points}")
     fusion_cfg = FusionConfig.from_yaml(args.fusion_config) if getattr(args, "fusion_config", None) else FusionConfig()
     cfg = EvalConfig(min_points=args.min_points, iou=getattr(args, "iou", "bev"), gt_rule=getattr(args, "gt_rule", "coff"),
                      bootstrap=getattr(args, "bootstrap", 1000),
@@ -131,6 +138,8 @@ def cmd_calibrate(args) -> int:
     from coff.eval.calibrate import run_calibration
     from coff.fusion.pipeline import trained_alignment
 
+    if args.out.exists() and not args.overwrite:
+        raise ValueError(f"--out {args.out} exists; pass --overwrite to replace it, or choose another --out")
     fusion_cfg, cfg = _configs(args)
     fusion_cfg = dataclasses.replace(fusion_cfg, align=args.align or trained_alignment(args.weights))
     test_split = None if args.test_split == "none" else args.test_split

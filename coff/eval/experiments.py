@@ -768,7 +768,9 @@ def protocol_block(records: Sequence[FrameRecord]) -> dict:
                      "lidar": sorted({r.lidar for r in rs if r.lidar}),
                      "senders": {str(n): sum(r.n_senders == n for r in rs) for n in sorted({r.n_senders for r in rs})},
                      **{k: int(sum(r.gt_stats[k] for r in rs)) for k in ("in_range", "counted", "excluded_few_points", "near", "far")}}
-    out["all"] = {"frames": len(records), **{k: int(sum(r.gt_stats[k] for r in records))
+    out["all"] = {"frames": len(records),
+                  "senders": {str(n): sum(r.n_senders == n for r in records) for n in sorted({r.n_senders for r in records})},
+                  **{k: int(sum(r.gt_stats[k] for r in records))
                                               for k in ("in_range", "counted", "excluded_few_points", "near", "far")}}
     return out
 

@@ -380,6 +380,21 @@ def protocol_note(summary: dict) -> str:
             "(late fusion on the ego weights). " + used + ".")
 
 
+def _gt_rule_text(eval_cfg: dict) -> str:
+    if eval_cfg.get("gt_rule") == "opencood":
+        return ("OpenCOOD's rule (`--gt-rule opencood`): boxes whose eight corners all lie inside the receiver's "
+                "x, y and z range, seen or not.")
+    return (f"Cars inside the receiver's BEV range with at least {eval_cfg['min_points']} LiDAR point(s) on them "
+            "in any agent's cloud (configurable with `--min-points`; 0 = every car in range; `--gt-rule opencood` "
+            "for OpenCOOD's rule).")
+
+
+def _senders_cell(counts: dict) -> str:
+    """``0: 2, 1: 5`` — how many frames fused how many senders (0 = the receiver alone)."""
+    by = counts.get("senders")
+    return ", ".join(f"{n}: {k}" for n, k in sorted(by.items(), key=lambda kv: int(kv[0]))) if by else ""
+
+
 def write_report(summary: dict, figs: dict[str, Path], out: Path) -> Path:
     """report.md: the tables and figures, in the order of the paper's experiment section."""
     out = Path(out)
@@ -393,14 +408,12 @@ def write_report(summary: dict, figs: dict[str, Path], out: Path) -> Path:
               f"AP = {cfg['ap']}. Evaluation took {cfg['seconds']} s.", ""]
     for note in cfg.get("notes", []):
         lines.append(f"> Note: {note}")
-    lines += ["", "## Which ground truth counts", "",
-              f"Cars inside the receiver's BEV range with at least {cfg['eval']['min_points']} LiDAR point(s) on them "
-              "in any agent's cloud (configurable with `--min-points`; 0 = every car in range). "
+    lines += ["", "## Which ground truth counts", "", _gt_rule_text(cfg["eval"]),
               f"Near/far split at {cfg['eval']['near_far_m']:g} m from the receiver.", ""]
-    rows = [[_row_label(summary, k), c["frames"], c.get("scenarios", ""), c["in_range"], c["counted"],
+    rows = [[_row_label(summary, k), c["frames"], c.get("scenarios", ""), _senders_cell(c), c["in_range"], c["counted"],
              c["excluded_few_points"], c["near"], c["far"]] for k, c in counts.items() if c.get("frames")]
-    lines += [_md_table(["scenario", "frames", "scenarios", "GT in range", "GT counted", "excluded (< k points)",
-                         "near", "far"], rows), ""]
+    lines += [_md_table(["scenario", "frames", "scenarios", "frames by senders used", "GT in range", "GT counted",
+                         "excluded", "near", "far"], rows), ""]
     lines += ["## The paper's table", "", PAPER_METRIC_NOTE, "",
               "### Ours: recall (%) near / far", "", paper_style_table(summary, "recall"), "",
               "### Ours: precision (%) near / far", "", paper_style_table(summary, "precision"), "",
@@ -545,10 +558,10 @@ def write_outputs(run: ExperimentRun, summary: dict, cfg: EvalConfig, out: Path)
 # ----------------------------------------------------------------------------- entry points
 
 def resolve_device(device: str) -> str:
-    """'auto' -> 'cuda' when available, else 'cpu'."""
-    import torch
+    """'auto' -> 'cuda' when available, else 'cpu' (:func:`coff.model.device.resolve_device`)."""
+    from coff.model.device import resolve_device as resolve
 
-    return ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    return resolve(device)
 
 
 def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", out: Path = Path("report"),

@@ -27,6 +27,7 @@ def add_commands(subparsers) -> None:
                                       "(default: the method's own shipped weights, coff/weights/<method>; late: ego)")
     p.add_argument("--scenario", default=None, help="only this scenario (default: all)")
     p.add_argument("--out", required=True, type=Path, help="folder for <scenario>/<timestamp>.json")
+    p.add_argument("--overwrite", action="store_true", help="replace prediction files already in --out")
     p.add_argument("--fusion-config", type=Path, default=None, help="FusionConfig YAML (default constants)")
     p.add_argument("--align", choices=("features", "points"),
                    help="sender alignment (default: the one the weights were trained with)")
@@ -60,6 +61,12 @@ def run_detect(args) -> int:
     jobs = [(s, t) for s in scenarios for t in dataset.timestamps(s)]
     if not jobs:
         raise FileNotFoundError(f"no frames to detect in {dataset.split_dir}")
+    existing = [args.out / s / f"{t}.json" for s, t in jobs if (args.out / s / f"{t}.json").exists()]
+    if existing and not args.overwrite:
+        raise ValueError(f"{len(existing)} of the {len(jobs)} prediction files exist already in {args.out} "
+                         f"(first: {existing[0]}); pass --overwrite to replace them, or choose another --out")
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a file, expected a folder")
     for scenario, timestamp in tqdm(jobs, desc=f"detect {args.method}", unit="frame"):
         frame = dataset.frame(scenario, timestamp)
         detections, infos = infer.with_info(frame, args.method)

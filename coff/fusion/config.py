@@ -1,6 +1,7 @@
 """FusionConfig: every constant of the fusion strategies, loadable from YAML."""
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -42,6 +43,16 @@ class FusionConfig:
             raise ValueError(f"FusionConfig.s_mode must be one of {S_MODES}, got {self.s_mode!r}")
         if not 0 <= self.t1 <= self.t2:
             raise ValueError(f"FusionConfig: need 0 <= t1 <= t2, got t1={self.t1}, t2={self.t2}")
+        for name in ("t1", "t2", "c1", "c2", "x_max", "y"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"FusionConfig.{name} must be finite, got {getattr(self, name)}")
+        if self.y <= 0 or self.x_max <= 0:
+            raise ValueError(f"FusionConfig: y and x_max must be > 0 (they scale feature maps), got y={self.y}, "
+                             f"x_max={self.x_max}")
+        if self.comm_range_m is not None and not self.comm_range_m > 0:
+            raise ValueError(f"FusionConfig.comm_range_m must be > 0 or null, got {self.comm_range_m}")
+        if self.max_boxes < 1:
+            raise ValueError(f"FusionConfig.max_boxes must be >= 1, got {self.max_boxes}")
         if self.align not in ALIGNMENTS:
             raise ValueError(f"FusionConfig.align must be one of {ALIGNMENTS}, got {self.align!r}")
         if self.resample not in RESAMPLING:
@@ -59,8 +70,13 @@ class FusionConfig:
     @classmethod
     def from_yaml(cls, path: str | Path) -> "FusionConfig":
         """Load from a YAML file holding the keys at top level or under ``fusion:``."""
-        with open(path) as fh:
-            data = yaml.safe_load(fh) or {}
+        try:
+            with open(path) as fh:
+                data = yaml.safe_load(fh) or {}
+        except OSError as err:
+            raise DataError(path, None, f"cannot read fusion config: {err.strerror or err}") from err
+        except yaml.YAMLError as err:
+            raise DataError(path, None, f"invalid yaml: {err}") from err
         if not isinstance(data, dict):
             raise DataError(path, None, "expected a mapping of FusionConfig keys")
         if "fusion" in data and isinstance(data["fusion"], dict):

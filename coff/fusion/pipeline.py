@@ -30,6 +30,7 @@ from coff.fusion.maxout import FCooperFusion
 from coff.fusion.warp import coverage_masks, warp_batch
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import sender_to_receiver, transform_points
+from coff.model.device import resolve_device
 from coff.model.detector import load_detector
 
 METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff")
@@ -188,9 +189,7 @@ class CooperativeInference:
 
     def __init__(self, detector, cfg: FusionConfig | None = None, device: str | torch.device | None = None,
                  score_threshold: float = 0.1):
-        if device is None:
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
+        self.device = torch.device(resolve_device(device))
         self.detector = detector.to(self.device).eval()
         self.cfg = cfg or FusionConfig()
         self.score_threshold = score_threshold
@@ -203,7 +202,7 @@ class CooperativeInference:
         Without ``cfg``, the alignment is the one the weights were trained with (their config's
         ``fusion.align``) and every other constant the paper's.
         """
-        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        device = resolve_device(device)
         if cfg is None:
             cfg = FusionConfig(align=trained_alignment(weights))
         return cls(load_detector(weights, device=device), cfg, device, score_threshold)

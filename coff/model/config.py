@@ -21,6 +21,8 @@ SPLITS = ("backbone", "extractor")
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
 
 
+CONFIG_SECTIONS = ("model", "train", "fusion", "method", "weights_sha256")  # top-level keys of a config file
+
 @dataclass
 class ModelConfig:
     """Pillar encoder, 2-D backbone and anchor head; ``grid`` fixes every map shape."""
@@ -120,14 +122,32 @@ class TrainConfig:
     val_every: int = 500  # steps; 0 disables validation
     val_frames: int = 50  # validation frames used each time (first N)
     ckpt_every: int = 200  # steps
+    ckpt_minutes: float = 5.0  # also checkpoint when this much wall time passed since the last one; 0 disables
     log_every: int = 10  # steps between metrics.jsonl rows
     num_workers: int = 0  # DataLoader workers (reading + augmentation)
 
     def __post_init__(self):
         if self.schedule not in ("onecycle", "cosine"):
             raise ValueError(f"TrainConfig.schedule must be 'onecycle' or 'cosine', got {self.schedule!r}")
-        if self.batch_size < 1:
-            raise ValueError("TrainConfig.batch_size must be >= 1")
+        for name, low in (("batch_size", 1), ("epochs", 1), ("ckpt_every", 1), ("log_every", 1),
+                          ("val_every", 0), ("val_frames", 0), ("num_workers", 0), ("min_points", 0)):
+            if getattr(self, name) < low:
+                raise ValueError(f"TrainConfig.{name} must be >= {low}, got {getattr(self, name)!r}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"TrainConfig.steps must be >= 1 (or null: train for epochs), got {self.steps!r}")
+        if self.max_senders is not None and self.max_senders < 0:
+            raise ValueError(f"TrainConfig.max_senders must be >= 0 (or null: all), got {self.max_senders!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"TrainConfig.lr must be a finite number > 0, got {self.lr!r}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"TrainConfig.weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
+        if not self.grad_clip > 0:  # inf is allowed: no clipping
+            raise ValueError(f"TrainConfig.grad_clip must be > 0, got {self.grad_clip!r}")
+        if not 0 < self.pct_start < 1:
+            raise ValueError(f"TrainConfig.pct_start must be in (0, 1), got {self.pct_start!r}")
+        if not (math.isfinite(self.ckpt_minutes) and self.ckpt_minutes >= 0):
+            raise ValueError(f"TrainConfig.ckpt_minutes must be a finite number >= 0 (0: no wall-time "
+                             f"checkpoints), got {self.ckpt_minutes!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -150,13 +170,13 @@ def load_config(path: str | Path = DEFAULT_CONFIG_PATH) -> tuple[ModelConfig, Tr
     """
     doc = _read_yaml(path)
     for key in doc:
-        if key not in ("model", "train", "fusion", "method"):
-            raise DataError(path, key, "unknown section (expected 'model', 'train', 'fusion', 'method')")
+        if key not in CONFIG_SECTIONS:
+            raise DataError(path, key, f"unknown section (expected one of {', '.join(CONFIG_SECTIONS)})")
     return ModelConfig.from_dict(doc.get("model") or {}, path), TrainConfig.from_dict(doc.get("train") or {}, path)
 
 
 def save_config(path: str | Path, model_cfg: ModelConfig, train_cfg: TrainConfig | None = None,
-                fusion: dict | None = None, method: str | None = None) -> None:
+                fusion: dict | None = None, method: str | None = None, weights_sha256: str | None = None) -> None:
     """Write the config beside a checkpoint so evaluation reloads exactly what was trained.
 
     ``fusion`` (a FusionConfig as a dict) and ``method`` (the fusion trained in the loop) let
@@ -169,6 +189,8 @@ def save_config(path: str | Path, model_cfg: ModelConfig, train_cfg: TrainConfig
         doc["fusion"] = fusion
     if method is not None:
         doc["method"] = method
+    if weights_sha256 is not None:
+        doc["weights_sha256"] = weights_sha256  # coff.model.weights refuses a file with another sum
     _write_yaml(path, doc)
 
 
@@ -182,8 +204,11 @@ def _read_yaml(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"config file not found: {path}")
-    with open(path) as f:
-        doc = yaml.safe_load(f) or {}
+    try:
+        with open(path) as f:
+            doc = yaml.safe_load(f) or {}
+    except yaml.YAMLError as err:
+        raise DataError(path, None, f"invalid yaml: {err}") from err
     if not isinstance(doc, dict):
         raise DataError(path, None, "config must be a YAML mapping")
     return doc

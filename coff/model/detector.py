@@ -20,6 +20,7 @@ from coff.model.config import ModelConfig
 from coff.model.encoder import PillarEncoder
 from coff.model.head import AnchorHead, HeadOutput
 from coff.model.voxelize import PillarVoxelizer
+from coff.model.weights import load_tensors, read_tensors
 
 __all__ = ["CooperativeDetector", "HeadOutput", "load_detector", "WEIGHTS_DIR"]
 
@@ -124,15 +125,16 @@ def trained_fusion(path_or_name: str | Path) -> dict:
 
 
 def load_detector(path_or_name: str | Path = "default", device: str | torch.device = "cpu") -> CooperativeDetector:
-    """Shipped weights by name (coff/weights/<name>.*, "default" = "fcooper") or a checkpoint; eval mode."""
-    from safetensors.torch import load_file
+    """Shipped weights by name (coff/weights/<name>.*, "default" = "fcooper") or a checkpoint; eval mode.
 
+    The file is checked against the ``weights_sha256`` of its YAML (:mod:`coff.model.weights`).
+    """
     weights, config = resolve_weights(path_or_name)
     if not weights.is_file():
         raise FileNotFoundError(f"detector weights not found: {weights} (from {path_or_name!r})")
     if not config.is_file():
         raise FileNotFoundError(f"detector config not found beside the weights: {config}")
     detector = CooperativeDetector(ModelConfig.from_yaml(config))
-    detector.load_state_dict(load_file(str(weights)))
+    load_tensors(detector, read_tensors(weights, config), config)
     detector.weights_version = weights_hash(weights)
     return detector.to(device).eval()

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import shutil
 from pathlib import Path
 
 from tqdm import tqdm
@@ -29,13 +31,43 @@ def add_commands(subparsers) -> None:
     p.add_argument("--max-distance", type=float, help="farthest sender from the receiver, m (default: 60)")
     p.add_argument("--config", type=Path, help="SimConfig YAML; flags that are given override its fields")
     p.add_argument("--out", type=Path, required=True, help="dataset root (ROOT/<split>/<scenario>/...)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace scenario folders that already exist (default: refuse, nothing is written)")
     p.set_defaults(func=run_simulate)
+
+
+def check_output(out: Path, configs: list[SimConfig], overwrite: bool) -> None:
+    """Refuse, before anything is written, an ``--out`` that is a file or holds these scenarios already."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, expected a dataset folder")
+    existing = [out / c.split / c.name for c in configs if (out / c.split / c.name).exists()]
+    if existing and not overwrite:
+        names = ", ".join(p.name for p in existing[:3]) + (f" and {len(existing) - 3} more" if len(existing) > 3 else "")
+        raise ValueError(f"{len(existing)} of these scenarios already exist in {existing[0].parent} ({names}); "
+                         "pass --overwrite to replace them, or choose another --out or --seed")
+
+
+def write_scenario(out: Path, cfg: SimConfig, bar) -> None:
+    """Simulate one scenario into a hidden ``.<name>.partial`` folder, then move it into place.
+
+    An interrupted run leaves no half-written scenario that a reader would take for a whole one, and
+    with ``--overwrite`` the old folder is replaced only once the new one is complete (never mixed).
+    """
+    from coff.data.opv2v import write_frame, write_protocol  # lazily: the writer is another stage
+
+    partial = f".{cfg.name}.partial"
+    split_dir = out / cfg.split
+    shutil.rmtree(split_dir / partial, ignore_errors=True)  # a previous interrupted run's leftovers
+    write_protocol(out, cfg.split, partial, cfg.settings())
+    for frame in simulate_scenario(cfg):
+        write_frame(out, cfg.split, dataclasses.replace(frame, scenario=partial))
+        bar.update(1)
+    shutil.rmtree(split_dir / cfg.name, ignore_errors=True)
+    os.replace(split_dir / partial, split_dir / cfg.name)
 
 
 def run_simulate(args: argparse.Namespace) -> int:
     """Simulate ``--scenarios`` scenarios and write them with the data package's OPV2V writer."""
-    from coff.data.opv2v import write_frame, write_protocol  # lazily: the writer is another stage
-
     if args.scenarios < 1:
         raise ValueError("--scenarios must be at least 1")
     fields = {k: getattr(args, k) for k in ("lidar", "n_senders", "n_frames", "split", "seed")
@@ -49,11 +81,9 @@ def run_simulate(args: argparse.Namespace) -> int:
                                                           args.max_distance if args.max_distance is not None else hi))
     kind = args.scenario or (base.scenario if args.config else "mix")
     configs = scenario_configs(base, kind, args.scenarios)
+    check_output(args.out, configs, args.overwrite)
     with tqdm(total=sum(c.n_frames for c in configs), desc="simulate", unit="frame") as bar:
         for cfg in configs:
-            write_protocol(args.out, cfg.split, cfg.name, cfg.settings())
-            for frame in simulate_scenario(cfg):
-                write_frame(args.out, cfg.split, frame)
-                bar.update(1)
+            write_scenario(args.out, cfg, bar)
     print(f"wrote {len(configs)} scenario(s), {bar.n} frames, to {args.out / base.split}")
     return 0

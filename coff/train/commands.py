@@ -21,8 +21,16 @@ def add_commands(subparsers) -> None:
                    help="map the head is trained on (default fcooper = maxout)")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG_PATH,
                    help="YAML with model:, train: and optional fusion: sections")
-    p.add_argument("--out", required=True, type=Path, help="run directory (checkpoint + metrics.jsonl)")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument("--out", required=True, type=Path,
+                   help="run directory (checkpoint + metrics.jsonl); one that holds a run needs --resume or "
+                        "--overwrite")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help="continue from the checkpoint in --out (written every train.ckpt_every steps, every "
+                            "train.ckpt_minutes of wall time, and on Ctrl-C)")
+    again.add_argument("--overwrite", action="store_true",
+                       help="start again in an --out that holds a run, deleting that run's checkpoint and "
+                            "metrics.jsonl (other files in the folder are kept)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--epochs", type=int, help="override train.epochs")
     group.add_argument("--steps", type=int, help="total optimiser steps (overrides epochs)")
@@ -39,12 +47,29 @@ def add_commands(subparsers) -> None:
     p.set_defaults(func=run_train)
 
 
+def check_flags(args: argparse.Namespace) -> None:
+    """The numeric flags of ``coff train``, checked before anything is read or written."""
+    for flag, value in (("--steps", args.steps), ("--epochs", args.epochs), ("--batch-size", args.batch_size),
+                        ("--threads", args.threads)):
+        if value is not None and value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+
+
 def run_train(args: argparse.Namespace) -> int:
-    """Load the configs and the data, then train."""
+    """Load the configs and the data, then train.
+
+    Ctrl-C / SIGTERM while training: the loop saves a checkpoint and raises
+    coff.train.loop.TrainingInterrupted (a KeyboardInterrupt whose message says the step and how to
+    continue); coff.cli.main prints it as one line and exits 130.
+    """
     from coff.fusion.config import FusionConfig
+    from coff.model.device import resolve_device
     from coff.model.config import load_config
+    from coff.train.checkpoint import check_run_dir
     from coff.train.loop import train
 
+    check_flags(args)
+    check_run_dir(args.out, args.resume, args.overwrite)  # before the data is read: fail in a second, not a minute
     if args.threads:
         import torch
         torch.set_num_threads(args.threads)
@@ -64,7 +89,10 @@ def run_train(args: argparse.Namespace) -> int:
     frames = dataset_from_args(args, args.data, args.split, max_senders=train_cfg.max_senders)
     val = dataset_from_args(args, args.data, args.val_split) if (args.data / args.val_split).is_dir() else None
     result = train(model_cfg, train_cfg, frames, args.out, fusion=args.fusion, fusion_cfg=fusion_cfg,
-                   val_frames=val, resume=args.resume, init=args.init, device=args.device,
-                   progress=not args.no_progress)
-    print(f"trained {result.step} steps (last loss {result.last_loss:.4f}) -> {result.out_dir}")
+                   val_frames=val, resume=args.resume, init=args.init, device=resolve_device(args.device),
+                   progress=not args.no_progress, overwrite=args.overwrite)
+    if result.last_loss != result.last_loss:  # NaN: no step ran (a resumed run that was complete)
+        print(f"{result.out_dir} is already at step {result.step}: nothing left to train")
+    else:
+        print(f"trained {result.step} steps (last loss {result.last_loss:.4f}) -> {result.out_dir}")
     return 0

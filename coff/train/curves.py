@@ -8,8 +8,11 @@ from matplotlib.figure import Figure
 
 
 def read_metrics(path: str | Path) -> tuple[list[dict], list[dict]]:
-    """Split a run's metrics.jsonl into (training rows, validation rows)."""
-    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    """Split a run's metrics.jsonl into (training rows, validation rows); a torn last line is dropped."""
+    from coff.train.checkpoint import read_metrics as read_rows
+
+    rows = read_rows(Path(path).parent) if Path(path).name == "metrics.jsonl" else \
+        [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
     return [r for r in rows if "total" in r], [r for r in rows if "val_loss" in r]
 
 

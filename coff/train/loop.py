@@ -3,13 +3,23 @@
 Intermediate fusion is trained end to end: the encoder gets gradients through the warp and the
 fusion of coff.fusion.pipeline.fuse_frame.  Everything that decides the result (init, data
 order, augmentation) is seeded, so a resumed run ends with the same weights as a straight one.
+
+Checkpoints: every ``ckpt_every`` steps, whenever ``ckpt_minutes`` of wall time passed since the
+last one, at the end, and when the run is stopped.  Ctrl-C (SIGINT) or SIGTERM finishes the step
+in progress, saves it and raises :class:`TrainingInterrupted` (a KeyboardInterrupt whose message
+is the one line to show); a second Ctrl-C stops at once, dropping the unfinished step, and still
+saves the last finished one unless the optimiser was in the middle of its update.  A resumed run
+continues exactly as if it had not been stopped.  Under DDP the ranks agree each step (one
+all-reduce) on whether to save or stop, so they all stop at the same step; rank 0 writes.
 """
 from __future__ import annotations
 
 import math
+import os
 import random
+import signal
+import threading
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -22,6 +32,7 @@ from tqdm import tqdm
 from coff.data.types import CoopFrame
 from coff.model.config import ModelConfig, TrainConfig
 from coff.model.detector import CooperativeDetector
+from coff.model.device import resolve_device
 from coff.train import checkpoint as ckpt
 from coff.train.dataset import TrainFrames, collate_frames, epoch_batches, training_boxes
 from coff.train.distributed import DistInfo, barrier, broadcast_buffers, init_from_env
@@ -66,7 +77,7 @@ def seed_everything(seed: int) -> None:
 
 
 def default_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(resolve_device("auto"))
 
 
 def make_scheduler(optimizer, cfg: TrainConfig, total_steps: int):
@@ -77,22 +88,83 @@ def make_scheduler(optimizer, cfg: TrainConfig, total_steps: int):
     return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(total_steps, 1), eta_min=cfg.lr * 0.01)
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training stopped by Ctrl-C / SIGTERM; ``str(err)`` is the one line to show the user (what
+    step it reached, whether and where it was saved, how to continue)."""
+
+    def __init__(self, message: str, step: int | None = None, saved: bool = False):
+        super().__init__(message)
+        self.step, self.saved = step, saved
+
+
+_clock = time.monotonic  # wall-time checkpoints (tests replace it)
+
+
+class _StopSignals:
+    """While training: the first SIGINT / SIGTERM asks the loop to stop after the current step; a
+    second one raises KeyboardInterrupt at once.  Installed only in the main thread of the main
+    process, never over a signal that is ignored (``nohup``)."""
+
+    def __init__(self):
+        self.requested: str | None = None  # name of the first signal
+        self._previous: dict = {}
+        self._pid = os.getpid()
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                if signal.getsignal(sig) is not signal.SIG_IGN:
+                    self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum, frame):
+        if os.getpid() != self._pid:  # a forked DataLoader worker: the main process decides
+            return
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        if self.requested is not None:
+            raise KeyboardInterrupt(name)
+        self.requested = name
+        try:  # os.write, not print: a print here can collide with the progress bar's own write
+            os.write(2, f"\n{name}: saving a checkpoint after this step, then stopping "
+                        f"(press Ctrl-C again to stop at once)\n".encode())
+        except OSError:
+            pass
+
+
+def _agree(flags: list[bool], info: DistInfo, device: torch.device) -> list[bool]:
+    """Under DDP: each flag is true on every rank when it is true on any (one all-reduce)."""
+    if not info.enabled:
+        return flags
+    import torch.distributed as dist
+
+    t = torch.tensor([float(f) for f in flags], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return [bool(v) for v in t.tolist()]
+
+
 def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence[CoopFrame], out_dir: str | Path,
           fusion: str = "ego", fusion_cfg=None, val_frames: Sequence[CoopFrame] | None = None,
           resume: bool = False, init: str | Path | None = None, device: str | torch.device | None = None,
-          stop_at: int | None = None, progress: bool = True, rank: int | None = None) -> TrainResult:
+          stop_at: int | None = None, progress: bool = True, rank: int | None = None,
+          overwrite: bool = False) -> TrainResult:
     """Train a detector into ``out_dir``; ``stop_at`` ends this call early (the schedule still
-    spans the full run), ``resume`` continues from ``out_dir``'s checkpoint. ``rank`` is
-    ignored (spawn_local passes it); the process group comes from the environment."""
+    spans the full run), ``resume`` continues from ``out_dir``'s checkpoint, ``overwrite`` deletes
+    the run already in ``out_dir`` (without either, a folder holding a run is refused before anything
+    is written). ``rank`` is ignored (spawn_local passes it); the process group comes from the
+    environment.  Ctrl-C / SIGTERM: see the module docstring (raises TrainingInterrupted)."""
     if fusion not in TRAINABLE_FUSIONS:
         raise ValueError(f"--fusion must be one of {TRAINABLE_FUSIONS}, got {fusion!r}")
     if len(train_frames) == 0:
         raise ValueError("no training frames")
+    out_dir = Path(out_dir)
+    ckpt.check_run_dir(out_dir, resume, overwrite)  # every rank, before any rank writes (init below waits for all)
     if fusion_cfg is None:
         from coff.fusion.config import FusionConfig
         fusion_cfg = FusionConfig()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     device = torch.device(device) if device is not None else default_device()
     info = init_from_env(device)
     if device.type == "cuda":
@@ -116,67 +188,126 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
     total = train_cfg.steps or train_cfg.epochs * steps_per_epoch
     scheduler = make_scheduler(optimizer, train_cfg, total)
 
-    step = 0
-    if resume and (out_dir / ckpt.STATE_FILE).is_file():
+    step, saved_step = 0, None  # saved_step: the step of the checkpoint on disk (None: none yet)
+    if resume:
         state = ckpt.load_checkpoint(out_dir, detector, optimizer, scheduler)
         planned = state["extra"].get("total_steps", total)
         if planned != total:
             raise ValueError(f"--resume: {out_dir} was planned for {planned} steps, not {total}; resume with the "
                              f"same --steps/--epochs, or start a new run from it with --init")
-        step = state["step"]
+        trained = state["extra"].get("fusion", fusion)
+        if trained != fusion:
+            raise ValueError(f"--resume: {out_dir} trains --fusion {trained}, not {fusion}; resume with "
+                             f"--fusion {trained}, or start a new run from it with --init")
+        step = saved_step = state["step"]
         if info.is_main:
             ckpt.truncate_metrics(out_dir, step)
-    elif resume:
-        warnings.warn(f"--resume: no checkpoint in {out_dir}, starting from step 0")
-    elif info.is_main and (out_dir / ckpt.METRICS_FILE).exists():
-        (out_dir / ckpt.METRICS_FILE).unlink()  # a fresh run starts a fresh curve
+    elif info.is_main:
+        if overwrite:
+            ckpt.remove_run(out_dir)  # the old run's files, only now that the new one is ready to start
+        out_dir.mkdir(parents=True, exist_ok=True)
     end = total if stop_at is None else min(total, stop_at)
 
     result = TrainResult(out_dir, step, float("nan"))
-    bar = tqdm(total=total, initial=step, desc=f"train {fusion}", disable=not (progress and info.is_main),
+    show = progress and info.is_main
+    bar = tqdm(total=total, initial=step, desc=f"train {fusion}", unit="step", disable=not show,
                dynamic_ncols=True)
+    save = lambda: _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion,
+                         total, fusion_cfg)
     started = time.time()
-    while step < end:
-        epoch, skip = divmod(step, steps_per_epoch)
-        loader = torch.utils.data.DataLoader(data, batch_sampler=batches_of(epoch)[skip:],
-                                             collate_fn=collate_frames, num_workers=train_cfg.num_workers)
-        for frames in loader:
-            detector.train()
-            losses = step_module(frames)
-            if not torch.isfinite(losses["total"]):
-                raise FloatingPointError(f"non-finite loss at step {step} (frames "
-                                         f"{[f'{f.scenario}/{f.timestamp}' for f in frames]})")
-            optimizer.zero_grad(set_to_none=True)
-            losses["total"].backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(detector.parameters(), train_cfg.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            step += 1
-            result.seen += [f"{f.scenario}/{f.timestamp}" for f in frames]
-            result.last_loss = float(losses["total"].detach())
-            bar.update(1)
-            bar.set_postfix(loss=f"{result.last_loss:.3f}", cls=f"{float(losses['cls']):.3f}",
-                            reg=f"{float(losses['reg']):.3f}")
-            if info.is_main and (step % train_cfg.log_every == 0 or step == end):
-                ckpt.append_metrics(out_dir, {
-                    "step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
-                    "time_s": round(time.time() - started, 2),
-                    **{k: float(v.detach()) for k, v in losses.items()}})
-            if val_frames and train_cfg.val_every and step % train_cfg.val_every == 0 and info.is_main:
-                subset = [val_frames[i] for i in range(min(train_cfg.val_frames, len(val_frames)))]
-                row = validate(detector, subset, fusion, fusion_cfg, train_cfg.min_points)
-                ckpt.append_metrics(out_dir, _finite({"step": step, **row}))
-                if progress:
-                    bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items()))
-            if step % train_cfg.ckpt_every == 0 and step < end:
-                _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion, total,
-                      fusion_cfg)
-            if step >= end:
-                break
-    bar.close()
-    _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, info, fusion, total, fusion_cfg)
+    last_save_time = _clock()
+    phase, buffers, rng = "between", None, ckpt.rng_state()  # phase: what an exception would interrupt
+    stop = _StopSignals()
+    try:
+        with stop:
+            while step < end:
+                epoch, skip = divmod(step, steps_per_epoch)
+                loader = torch.utils.data.DataLoader(data, batch_sampler=batches_of(epoch)[skip:],
+                                                     collate_fn=collate_frames, num_workers=train_cfg.num_workers)
+                for frames in loader:
+                    # what a hard interrupt in the forward pass must undo: BatchNorm statistics (and RNG)
+                    buffers, rng, phase = [b.detach().clone() for b in detector.buffers()], ckpt.rng_state(), "forward"
+                    detector.train()
+                    losses = step_module(frames)
+                    if not torch.isfinite(losses["total"]):
+                        raise FloatingPointError(f"non-finite loss at step {step} (frames "
+                                                 f"{[f'{f.scenario}/{f.timestamp}' for f in frames]})")
+                    optimizer.zero_grad(set_to_none=True)
+                    losses["total"].backward()
+                    grad_norm = torch.nn.utils.clip_grad_norm_(detector.parameters(), train_cfg.grad_clip)
+                    phase = "update"
+                    optimizer.step()
+                    scheduler.step()
+                    step += 1
+                    phase = "between"
+                    result.seen += [f"{f.scenario}/{f.timestamp}" for f in frames]
+                    result.last_loss = float(losses["total"].detach())
+                    if info.is_main and (step % train_cfg.log_every == 0 or step == end):
+                        ckpt.append_metrics(out_dir, {
+                            "step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0],
+                            "grad_norm": float(grad_norm), "time_s": round(time.time() - started, 2),
+                            **{k: float(v.detach()) for k, v in losses.items()}})
+                    if val_frames and train_cfg.val_every and step % train_cfg.val_every == 0 and info.is_main:
+                        subset = [val_frames[i] for i in range(min(train_cfg.val_frames, len(val_frames)))]
+                        row = validate(detector, subset, fusion, fusion_cfg, train_cfg.min_points, progress=show)
+                        ckpt.append_metrics(out_dir, _finite({"step": step, **row}))
+                        if show:
+                            bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items()))
+                    now = _clock()
+                    late = bool(train_cfg.ckpt_minutes) and now - last_save_time >= 60 * train_cfg.ckpt_minutes
+                    late, stopping = _agree([late, stop.requested is not None], info, device)
+                    if step < end and (step % train_cfg.ckpt_every == 0 or late or stopping):
+                        save()
+                        saved_step, last_save_time = step, now
+                    bar.set_postfix(loss=f"{result.last_loss:.3f}", cls=f"{float(losses['cls']):.3f}",
+                                    reg=f"{float(losses['reg']):.3f}",
+                                    **({} if saved_step is None else {"ckpt": saved_step}), refresh=False)
+                    bar.update(1)
+                    if stopping and step < end:
+                        raise TrainingInterrupted(
+                            f"{_stopped_by(stop.requested)} at step {step}; checkpoint saved in {out_dir}; "
+                            f"continue with --resume", step, saved=True)
+                    if step >= end:
+                        break
+            bar.close()
+            save()  # a signal now changes nothing: the run is complete once this is written
+    except TrainingInterrupted:
+        raise
+    except KeyboardInterrupt:
+        bar.close()
+        raise _hard_stop(phase, step, saved_step, buffers, rng, detector, out_dir, info, model_cfg, train_cfg,
+                         optimizer, scheduler, fusion, total, fusion_cfg) from None
+    finally:
+        bar.close()
     result.step, result.detector = step, detector
     return result
+
+
+def _stopped_by(signal_name: str | None) -> str:
+    return "interrupted" if signal_name in (None, "Ctrl-C") else f"stopped by {signal_name}"
+
+
+def _hard_stop(phase, step, saved_step, buffers, rng, detector, out_dir, info: DistInfo, model_cfg, train_cfg,
+               optimizer, scheduler, fusion, total, fusion_cfg) -> TrainingInterrupted:
+    """A KeyboardInterrupt inside a step (second Ctrl-C, or raised by the data): save the last
+    finished step if the model still holds it, and say what was kept."""
+    kept = (f"the checkpoint in {out_dir} (step {saved_step}) is kept; continue with --resume"
+            if saved_step is not None else "nothing was saved")
+    if phase == "update":  # parameters and optimiser half-way between two steps: not a state to save
+        return TrainingInterrupted(f"interrupted at step {step} during the optimiser update; {kept}", step)
+    if step == 0 or step == saved_step:
+        done = "before the first step" if step == 0 and saved_step is None else f"at step {step}"
+        return TrainingInterrupted(f"interrupted {done}; {kept}", step, saved_step is not None)
+    if phase == "forward":  # the unfinished forward pass moved the BatchNorm statistics: put them back
+        with torch.no_grad():
+            for b, saved in zip(detector.buffers(), buffers):
+                b.copy_(saved)
+    if info.is_main:  # no collectives here: the other ranks may be anywhere
+        ckpt.save_checkpoint(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step,
+                             extra={"fusion": fusion, "world_size": info.world_size, "total_steps": total},
+                             fusion=fusion_cfg.to_dict(), rng=rng if phase == "forward" else None)
+    return TrainingInterrupted(f"interrupted at step {step}; checkpoint saved in {out_dir}; continue with --resume",
+                               step, saved=True)
 
 
 def _finite(row: dict) -> dict:
@@ -196,7 +327,8 @@ def _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, i
 
 @torch.no_grad()
 def validate(detector: CooperativeDetector, frames: Sequence[CoopFrame], fusion: str, fusion_cfg,
-             min_points: int = 1, score_threshold: float = 0.3, iou: float = 0.5) -> dict[str, float]:
+             min_points: int = 1, score_threshold: float = 0.3, iou: float = 0.5,
+             progress: bool = False) -> dict[str, float]:
     """Mean validation loss and a cheap proxy of detection quality (not AP).
 
     ``val_recall50``: share of learnable GT boxes matched by a detection (score >= 0.3, BEV
@@ -207,7 +339,7 @@ def validate(detector: CooperativeDetector, frames: Sequence[CoopFrame], fusion:
     was_training = detector.training
     detector.eval()
     losses, matched_gt, n_gt, matched_det, n_det = [], 0, 0, 0, 0
-    for frame in tqdm(frames, desc="validate", leave=False, disable=True):
+    for frame in tqdm(frames, desc="validate", unit="frame", leave=False, disable=not progress):
         gt = training_boxes(frame, detector.cfg.grid, fusion, min_points)
         out = detector.head(fused_map(detector, frame, fusion, fusion_cfg)[None])
         losses.append(float(detector.loss(out, [torch.from_numpy(gt)])["total"]))

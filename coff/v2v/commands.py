@@ -15,6 +15,8 @@ def add_commands(subparsers) -> None:
     gen = keys_sub.add_parser("gen", help="write <id>.key private keys and trust/<id>.pem public keys")
     gen.add_argument("--ids", type=int, nargs="+", required=True, help="vehicle (cav) ids")
     gen.add_argument("--out", required=True, help="output directory")
+    gen.add_argument("--overwrite", action="store_true",
+                     help="replace keys that exist already (otherwise gen refuses and writes nothing)")
     gen.set_defaults(func=_keys_gen)
 
     node = subparsers.add_parser("node", help="run one vehicle as a V2V process over Zenoh")
@@ -66,7 +68,7 @@ def _common(p: argparse.ArgumentParser, default_listen: list[str], default_conne
 def _keys_gen(args) -> int:
     from coff.v2v.keys import generate_keys
 
-    paths = generate_keys(args.ids, args.out)
+    paths = generate_keys(args.ids, args.out, overwrite=args.overwrite)
     print(f"wrote {len(paths)} private keys to {args.out} and public keys to {args.out}/trust")
     return 0
 

@@ -1,6 +1,8 @@
 """ECDSA P-256 key pairs and the receiver's trust store (a directory of ``<sender_id>.pem``)."""
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 from cryptography.hazmat.primitives import serialization
@@ -14,18 +16,35 @@ def generate_private_key() -> ec.EllipticCurvePrivateKey:
     return ec.generate_private_key(ec.SECP256R1())
 
 
+def _write_atomic(path: Path, data: bytes, mode: int) -> None:
+    """Write ``data`` to ``path`` through a temporary file created with ``mode`` and renamed over it.
+
+    The file never exists with looser permissions than ``mode`` (not even for a moment), and a
+    file it replaces stays whole until the new one is complete.
+    """
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")  # mode 0600
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def save_private_key(key: ec.EllipticCurvePrivateKey, path: str | Path) -> None:
-    """Write an unencrypted PKCS#8 PEM, readable by its owner only."""
-    path = Path(path)
-    path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                       serialization.NoEncryption()))
-    path.chmod(0o600)
+    """Write an unencrypted PKCS#8 PEM, readable by its owner only (mode 0600 from the start)."""
+    _write_atomic(Path(path), key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                serialization.NoEncryption()), 0o600)
 
 
 def save_public_key(key: ec.EllipticCurvePublicKey, path: str | Path) -> None:
-    """Write a SubjectPublicKeyInfo PEM."""
-    Path(path).write_bytes(key.public_bytes(serialization.Encoding.PEM,
-                                            serialization.PublicFormat.SubjectPublicKeyInfo))
+    """Write a SubjectPublicKeyInfo PEM (mode 0644)."""
+    _write_atomic(Path(path), key.public_bytes(serialization.Encoding.PEM,
+                                               serialization.PublicFormat.SubjectPublicKeyInfo), 0o644)
 
 
 def load_private_key(path: str | Path) -> ec.EllipticCurvePrivateKey:
@@ -50,17 +69,44 @@ def load_public_key(path: str | Path) -> ec.EllipticCurvePublicKey:
     return key
 
 
-def generate_keys(ids: list[int], out: str | Path) -> dict[int, Path]:
-    """Write ``out/<id>.key`` (private) per id and ``out/trust/<id>.pem`` (public); return key paths."""
+def generate_keys(ids: list[int], out: str | Path, overwrite: bool = False) -> dict[int, Path]:
+    """Write ``out/<id>.key`` (private) per id and ``out/trust/<id>.pem`` (public); return key paths.
+
+    Every check runs before anything is written: ``out`` (or ``out/trust``) being a file, a negative
+    id, and, unless ``overwrite``, any of the keys existing already is a ValueError and leaves the
+    folder exactly as it was.  With ``overwrite`` an existing key is replaced.
+    """
     out = Path(out)
     trust = out / "trust"
+    ids = list(dict.fromkeys(int(i) for i in ids))  # once each, in the order given
+    negative = [i for i in ids if i < 0]
+    if negative:
+        raise ValueError(f"--ids {' '.join(map(str, negative))}: cav ids must be integers >= 0 "
+                         f"(the trust store reads <sender_id>.pem)")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, expected a folder")
+    above = next((p for p in out.parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise ValueError(f"--out {out}: {above} is a file, expected a folder")
+    if trust.exists() and not trust.is_dir():
+        raise ValueError(f"--out {out}: {trust} is a file, expected a folder (the public keys go there)")
+    targets = {i: (out / f"{i}.key", trust / f"{i}.pem") for i in ids}
+    existing = [p for pair in targets.values() for p in pair if p.exists() or p.is_symlink()]
+    folders = [p for p in existing if p.is_dir()]
+    if folders:
+        raise ValueError(f"--out {out}: {', '.join(map(str, folders))} is a folder, expected a key file "
+                         "(remove it or choose another --out)")
+    if existing and not overwrite:
+        exist = "1 key exists" if len(existing) == 1 else f"{len(existing)} keys exist"
+        raise ValueError(f"--out {out}: {exist} already: {', '.join(map(str, existing))}; "
+                         "pass --overwrite to replace them or choose another --out")
     trust.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for cav_id in ids:
+    for cav_id, (key_path, pem_path) in targets.items():
         key = generate_private_key()
-        paths[int(cav_id)] = out / f"{int(cav_id)}.key"
-        save_private_key(key, paths[int(cav_id)])
-        save_public_key(key.public_key(), trust / f"{int(cav_id)}.pem")
+        save_private_key(key, key_path)
+        save_public_key(key.public_key(), pem_path)
+        paths[cav_id] = key_path
     return paths
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from coff.data.errors import DataError
 from coff.data.opv2v import OPV2VDataset
 from coff.data.types import AgentObservation
 from coff.fusion.config import FusionConfig
@@ -30,7 +31,7 @@ from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_b
 from coff.v2v.keys import TrustStore, load_private_key
 from coff.v2v.message import (DEFAULT_COMPRESSION, DEFAULT_ENCODING, Rejected, encode_message,
                               parse_envelope)
-from coff.v2v.transport import DEFAULT_KEY_TEMPLATE, Received, Transport, data_key
+from coff.v2v.transport import DEFAULT_KEY_TEMPLATE, Received, Transport, check_endpoints, data_key
 
 log = logging.getLogger("coff.v2v.nodes")
 
@@ -55,11 +56,81 @@ def _ms(seconds: float) -> float:
     return round(seconds * 1e3, 3)
 
 
-def _timestamps(dataset: OPV2VDataset, scenario: str, cav: int, frames: int | None) -> list[str]:
-    if cav not in dataset.cav_ids(scenario):
-        raise ValueError(f"cav {cav} is not in scenario {scenario!r} (cavs: {dataset.cav_ids(scenario)})")
+_MAX_LISTED = 20  # how many names an error lists before it just counts
+
+
+def _listing(names) -> str:
+    names = [str(n) for n in names]
+    if not names:
+        return "none"
+    more = f" and {len(names) - _MAX_LISTED} more" if len(names) > _MAX_LISTED else ""
+    return ", ".join(names[:_MAX_LISTED]) + more
+
+
+def _folder_names(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def _open_dataset(data: str, split: str, scenario: str, cav: int,
+                  frames: int | None) -> tuple[OPV2VDataset, list[str]]:
+    """The dataset and this node's frame timestamps; a DataError naming the flag for any bad one.
+
+    Runs before the detector is loaded or a Zenoh session opens, so a typo fails at once.
+    """
+    root = Path(data)
+    if not root.is_dir():
+        raise DataError(root, "--data", "is a file, expected an OPV2V-layout dataset folder" if root.exists()
+                        else "no such folder (expected an OPV2V-layout dataset root)")
+    if not (root / split).is_dir():
+        raise DataError(root, "--split", f"no split folder {split!r} here (splits: {_listing(_folder_names(root))})")
+    if frames is not None and frames < 1:
+        raise ValueError(f"--frames {frames}: expected a number of frames >= 1")
+    dataset = OPV2VDataset(root, split)
+    if scenario not in dataset.scenarios():
+        raise DataError(dataset.split_dir, "--scenario",
+                        f"no scenario {scenario!r} (scenarios: {_listing(dataset.scenarios())})")
+    cavs = dataset.cav_ids(scenario)
+    if cav not in cavs:
+        raise DataError(dataset.split_dir / scenario, "--cav",
+                        f"no cav {cav} in scenario {scenario!r} (cavs: {_listing(cavs)})")
     stamps = dataset.timestamps(scenario)
-    return stamps if frames is None else stamps[:frames]
+    if not stamps:
+        raise DataError(dataset.split_dir / scenario, "--scenario",
+                        "no frame is complete (pcd and yaml) for every cav")
+    return dataset, stamps if frames is None else stamps[:frames]
+
+
+def _load_key(path: str):
+    """``--key``: this vehicle's private key; a DataError naming the flag when it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "--key", "is a folder, expected a private key file (<id>.key from coff keys gen)"
+                        if path.exists() else "no such file (expected <id>.key from coff keys gen)")
+    try:
+        head = path.read_bytes()[:4096]
+    except OSError as err:
+        raise DataError(path, "--key", f"cannot be read ({err.strerror})") from None
+    if b"PUBLIC KEY-----" in head:
+        raise DataError(path, "--key", "is a public key; expected the private <id>.key (coff keys gen writes the "
+                        "public one to trust/<id>.pem for receivers)")
+    try:
+        return load_private_key(path)
+    except DataError:
+        raise DataError(path, "--key", "not an unencrypted ECDSA P-256 private key PEM "
+                        "(expected <id>.key from coff keys gen)") from None
+
+
+def _load_trust(path: str) -> TrustStore:
+    """``--trust``: a folder holding at least one ``<sender_id>.pem``."""
+    path = Path(path)
+    if not path.is_dir():
+        raise DataError(path, "--trust", "is a file, expected a folder of <sender_id>.pem" if path.exists()
+                        else "no such folder (expected the trust/ folder written by coff keys gen)")
+    if not any(path.glob("*.pem")):
+        others = sorted(p.name for p in path.iterdir())
+        raise DataError(path, "--trust", f"holds no .pem public key (expected <sender_id>.pem from coff keys gen; "
+                        f"found: {_listing(others)})")
+    return TrustStore.from_dir(path)
 
 
 @torch.no_grad()
@@ -92,14 +163,21 @@ class SenderConfig:
     linger_s: float = 1.0  # keep the session open so the last message is delivered
     allow_remote: bool = False
 
+    def __post_init__(self):
+        if not self.rate > 0:
+            raise ValueError(f"--rate {self.rate}: expected a replay rate > 0 Hz")
+        Clock(self.clock)
+
 
 def run_sender(cfg: SenderConfig) -> int:
     """Replay, encode, sign and publish one agent's frames at ``cfg.rate``; returns frames sent."""
-    detector = load_detector(cfg.weights, cfg.device)
-    dataset = OPV2VDataset(cfg.data, cfg.split)
-    stamps = _timestamps(dataset, cfg.scenario, cfg.cav, cfg.frames)
-    private_key = load_private_key(cfg.key)
+    # every input is checked before the (slow) detector load and before any Zenoh session opens
+    dataset, stamps = _open_dataset(cfg.data, cfg.split, cfg.scenario, cfg.cav, cfg.frames)
+    private_key = _load_key(cfg.key)
+    check_endpoints(cfg.listen, cfg.allow_remote, "--listen")
+    check_endpoints(cfg.connect, cfg.allow_remote, "--connect")
     clock = Clock(cfg.clock)
+    detector = load_detector(cfg.weights, cfg.device)
     key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
     with Transport(cfg.listen, cfg.connect, cfg.allow_remote) as transport:
         publisher = transport.publisher(key)
@@ -165,10 +243,17 @@ class ReceiverConfig:
 
 
 class FrameInbox:
-    """Sorts arriving messages by frame timestamp so each frame takes only its own maps."""
+    """Sorts arriving messages by frame timestamp so each frame takes only its own maps.
 
-    def __init__(self, transport: Transport, checker: MessageChecker, own_key: str):
+    ``transport`` is anything with ``inbox`` (a queue of :class:`Received`) and the
+    :class:`~coff.v2v.transport.Liveliness` sets; ``known`` are the sender keys expected from the
+    start (the dataset's other cavs).
+    """
+
+    def __init__(self, transport: Transport, checker: MessageChecker, own_key: str, known=()):
         self.transport, self.checker, self.own_key = transport, checker, own_key
+        self.known: set[str] = set(known) - {own_key}
+        self.heard: set[str] = set()  # keys that delivered a well-formed message at least once
         self.pending: dict[str, list[Received]] = {}
         self.done: set[str] = set()
         self.late = 0
@@ -181,6 +266,7 @@ class FrameInbox:
         except Rejected:
             self.checker.accept(item.data, 0, receiver_pose)  # counted and logged under its reason
             return
+        self.heard.add(item.key)
         if frame in self.done:
             self.late += 1
             log.warning("message from %s for frame %s arrived after that frame was done", item.key, frame)
@@ -208,32 +294,54 @@ class FrameInbox:
         self.done.add(frame)
         return self.pending.pop(frame, [])
 
-    def missing(self, frame_items: list[Received]) -> list[str]:
+    def senders(self) -> set[str]:
+        """Every sender key this receiver knows: from the dataset, ever alive, or ever heard.
+
+        Not only the live ones: a sender that died (its liveliness token went away) is still
+        expected, so it shows as missing on every later frame.
+        """
         with self.transport.alive_changed:
-            return sorted(self.transport.alive - {self.own_key} - {m.key for m in frame_items})
+            seen = set(self.transport.seen) | set(self.transport.alive)
+        return (self.known | seen | self.heard) - {self.own_key}
+
+    def missing(self, frame_items: list[Received]) -> list[str]:
+        """Known senders (:meth:`senders`) with no message among ``frame_items``, in sender-id order."""
+        return sorted(self.senders() - {m.key for m in frame_items}, key=_sender_order)
 
 
 def _sender_id(key: str) -> str:
     return key.rsplit("/", 1)[-1]
 
 
+def _sender_order(key: str) -> tuple:
+    sid = _sender_id(key)
+    return (0, int(sid), key) if sid.isdigit() else (1, 0, key)
+
+
 def run_receiver(cfg: ReceiverConfig) -> int:
     """Process ``cfg.frames`` frames; writes predictions/<timestamp>.json and stats.jsonl."""
-    detector = load_detector(cfg.weights, cfg.device)
-    dataset = OPV2VDataset(cfg.data, cfg.split)
-    stamps = _timestamps(dataset, cfg.scenario, cfg.cav, cfg.frames)
+    # every input is checked before the (slow) detector load and before any Zenoh session opens
+    dataset, stamps = _open_dataset(cfg.data, cfg.split, cfg.scenario, cfg.cav, cfg.frames)
+    trust = _load_trust(cfg.trust)
     out = Path(cfg.out)
-    (out / "predictions").mkdir(parents=True, exist_ok=True)
+    above = next((p for p in (out / "predictions", out, *out.parents) if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise DataError(above, "--out", "is a file, expected a folder")
+    check_endpoints(cfg.listen, cfg.allow_remote, "--listen")
+    check_endpoints(cfg.connect, cfg.allow_remote, "--connect")
     clock = Clock(cfg.clock)
+    detector = load_detector(cfg.weights, cfg.device)
+    (out / "predictions").mkdir(parents=True, exist_ok=True)
     own_key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
     all_keys = data_key(cfg.scenario, "*", cfg.key_template)
+    known = [data_key(cfg.scenario, c, cfg.key_template) for c in dataset.cav_ids(cfg.scenario)]
     with Transport(cfg.listen, cfg.connect, cfg.allow_remote) as transport, \
             open(out / "stats.jsonl", "w") as stats_file:
         transport.subscribe(all_keys)  # first, so senders start while this node calibrates (messages queue)
         transport.watch_liveliness(all_keys)
-        own_maps, checker = _make_checker(cfg, detector, dataset, stamps)
+        own_maps, checker = _make_checker(cfg, detector, dataset, stamps, trust)
         _wait_for_senders(transport, own_key, cfg.wait_senders, cfg.wait_senders_s)
-        inbox = FrameInbox(transport, checker, own_key)
+        inbox = FrameInbox(transport, checker, own_key, known)
         for index, stamp in enumerate(tqdm(stamps, desc=f"receiver {cfg.cav}", unit="frame")):
             stats = _receive_frame(cfg, detector, dataset, clock, checker, inbox, index, stamp, own_maps.pop(stamp, None))
             stats_file.write(json.dumps(stats) + "\n")
@@ -242,7 +350,8 @@ def run_receiver(cfg: ReceiverConfig) -> int:
     return len(stamps)
 
 
-def _make_checker(cfg: ReceiverConfig, detector, dataset, stamps: list[str]) -> tuple[dict, MessageChecker]:
+def _make_checker(cfg: ReceiverConfig, detector, dataset, stamps: list[str],
+                  trust: TrustStore) -> tuple[dict, MessageChecker]:
     """The checker; without a configured value bound, derive it from this model's own first frames."""
     own_maps = {}
     if cfg.checks.value_bound is None:
@@ -252,7 +361,7 @@ def _make_checker(cfg: ReceiverConfig, detector, dataset, stamps: list[str]) -> 
             own_maps[stamp] = (_encode(detector, points), time.perf_counter() - t0)  # reused, with its time
         cfg.checks.value_bound = feature_bound(m for m, _ in own_maps.values())
         log.info("value bound from %d own frames: %.4g", len(own_maps), cfg.checks.value_bound)
-    checker = MessageChecker(TrustStore.from_dir(cfg.trust), ReceiverSpec.of_detector(detector), cfg.checks)
+    checker = MessageChecker(trust, ReceiverSpec.of_detector(detector), cfg.checks)
     return own_maps, checker
 
 

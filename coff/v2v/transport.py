@@ -31,15 +31,19 @@ def alive_key(key: str) -> str:
     return f"{key}/alive"
 
 
-def _check_endpoints(endpoints: list[str], allow_remote: bool) -> None:
+def check_endpoints(endpoints: list[str], allow_remote: bool, flag: str | None = None) -> None:
+    """Refuse a non-loopback endpoint unless ``allow_remote``; ``flag`` names the option in the error."""
     for ep in endpoints:
         if not allow_remote and not ep.startswith(_LOOPBACK_PREFIXES):
+            if flag:
+                raise ValueError(f"{flag} {ep}: not a loopback endpoint (tcp/127.x.x.x:PORT); "
+                                 "pass --allow-remote to use it")
             raise ValueError(f"endpoint {ep!r} is not loopback; pass allow_remote=True (--allow-remote) to use it")
 
 
 def zenoh_config(listen: list[str], connect: list[str], allow_remote: bool = False) -> zenoh.Config:
     """Peer-mode config with explicit endpoints only (no multicast or gossip discovery)."""
-    _check_endpoints(list(listen) + list(connect), allow_remote)
+    check_endpoints(list(listen) + list(connect), allow_remote)
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -57,15 +61,38 @@ class Received:
     recv_ns: int
 
 
-class Transport:
+class Liveliness:
+    """Which peers hold a liveliness token now (``alive``) and which ever did (``seen``).
+
+    Kept apart from the Zenoh session so the bookkeeping can be driven (and tested) without one.
+    """
+
+    def __init__(self):
+        self.alive: set[str] = set()  # keys (without /alive) of peers holding a liveliness token
+        self.seen: set[str] = set()  # every peer key that was ever alive; a dead one stays here
+        self.alive_changed = threading.Condition()
+
+    def mark(self, key: str, alive: bool) -> None:
+        """A peer's token appeared (``alive``) or disappeared: update the sets and wake waiters."""
+        with self.alive_changed:
+            if alive:
+                self.alive.add(key)
+                self.seen.add(key)
+                log.info("sender %s is alive", key)
+            else:
+                self.alive.discard(key)
+                log.warning("sender %s went away", key)
+            self.alive_changed.notify_all()
+
+
+class Transport(Liveliness):
     """A Zenoh session: publishers, a subscriber feeding a queue, liveliness of peers."""
 
     def __init__(self, listen: list[str] = (), connect: list[str] = (), allow_remote: bool = False):
-        self.session = zenoh.open(zenoh_config(listen, connect, allow_remote))
+        config = zenoh_config(listen, connect, allow_remote)  # a bad endpoint fails before anything opens
+        super().__init__()
+        self.session = zenoh.open(config)
         self.inbox: queue.Queue[Received] = queue.Queue()
-        self.alive: set[str] = set()  # keys (without /alive) of peers holding a liveliness token
-        self.seen: set[str] = set()  # every peer key that was ever alive
-        self.alive_changed = threading.Condition()
         self._declared: list = []
 
     def publisher(self, key: str):
@@ -97,16 +124,7 @@ class Transport:
     def watch_liveliness(self, key_expr: str) -> None:
         """Track which peers matching ``key_expr`` (a data key expression) are alive."""
         def on_change(sample) -> None:
-            key = str(sample.key_expr).removesuffix("/alive")
-            with self.alive_changed:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    self.alive.add(key)
-                    self.seen.add(key)
-                    log.info("sender %s is alive", key)
-                else:
-                    self.alive.discard(key)
-                    log.warning("sender %s went away", key)
-                self.alive_changed.notify_all()
+            self.mark(str(sample.key_expr).removesuffix("/alive"), sample.kind == zenoh.SampleKind.PUT)
         self._declared.append(self.session.liveliness().declare_subscriber(alive_key(key_expr), on_change,
                                                                            history=True))
 

@@ -76,3 +76,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff
+weights_sha256: 02412fd545b0c9c30ce7e52a271c9d8582ae78ff89aeededca9f761f15904614

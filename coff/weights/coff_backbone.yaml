@@ -76,3 +76,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff
+weights_sha256: e81105d1a6ea660d6bf2c86d55caecbf65e02af1da7d3cdc45a7d4eac1180f31

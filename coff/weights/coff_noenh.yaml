@@ -76,3 +76,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff_noenh
+weights_sha256: 4648470ccf887165efc91b4dc0f312e75c351aad7e9a3ae5b065e609d5911eb5

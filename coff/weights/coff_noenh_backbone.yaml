@@ -76,3 +76,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff_noenh
+weights_sha256: d55724e89fc8f43b99525e81e526ae0d594619dfd8bc428971a217dae957fe97

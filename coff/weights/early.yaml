@@ -76,3 +76,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: early
+weights_sha256: ed1f46bc6f74ad6d0698c54ba197c0924e486540ebb4b893b986bdf0b522d301

@@ -76,3 +76,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: ego
+weights_sha256: 042e1a710af71acf55f1c225df71b161a9673051139cfc69512935937168a975

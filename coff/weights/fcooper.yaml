@@ -76,3 +76,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: fcooper
+weights_sha256: e7e74eb3e804f88561e88a558275d7600365bd2415eb29de6d2a9837559275a4

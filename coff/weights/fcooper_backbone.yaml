@@ -76,3 +76,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: fcooper
+weights_sha256: fe3557937aa147024bd08de681ff883fb16d24415211d2a55c706f1e3adea05f

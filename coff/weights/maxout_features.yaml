@@ -57,3 +57,4 @@ train:
   ckpt_every: 200
   log_every: 10
   num_workers: 0
+weights_sha256: b44bc1a37b32edcb13e9666f19fc68f3d3e35f8780cf5d028c8505f40d55efc5

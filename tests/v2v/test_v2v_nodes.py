@@ -125,6 +125,7 @@ def test_killed_sender_receiver_goes_on_lossy_within_tolerance(world):
     stats = [json.loads(line) for line in (out / "stats.jsonl").read_text().splitlines()]
     assert len(stats) == 3 and all((out / "predictions" / f"{s['frame']}.json").is_file() for s in stats)
     assert [s["senders_used"] for s in stats] == [[steady, doomed], [steady], [steady]]
+    assert [s["missing"] for s in stats] == [[], [str(doomed)], [str(doomed)]]  # dead: missing from then on
     assert all(s["rejections"] == {} for s in stats)
     assert "went away" in recv_log.read_text()
     # lossy sparse16 vs offline fp32 on the frames fused with the steady sender alone
