@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     traceback.
     """
     args = build_parser().parse_args(argv)
+    before = warnings.formatwarning
     warnings.formatwarning = lambda message, *_: f"coff {args.command}: warning: {one_line(str(message))}\n"
     try:
         return int(args.func(args) or 0)
@@ -56,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         print(f"coff {args.command}: error: {os_error_line(err)}", file=sys.stderr)
         return 2
+    finally:
+        warnings.formatwarning = before
 
 
 def one_line(message: str) -> str:

@@ -4,6 +4,7 @@ cases are in tests/train and tests/v2v, next to their code.)"""
 from __future__ import annotations
 
 import errno
+import os
 import shutil
 import subprocess
 import sys
@@ -206,3 +207,14 @@ def test_every_command_prints_its_help(capsys):
                 child.format_help()
     assert {"simulate", "show", "train", "detect", "eval", "calibrate", "demo", "reproduce"} <= set(commands)
     parser.format_help()
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes into read-only folders")
+def test_simulate_into_a_read_only_folder(work, capsys):
+    locked = work / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        fails_cleanly(["simulate", "--frames", "1", "--out", str(locked)], "Permission denied", capsys, work)
+    finally:
+        locked.chmod(0o700)

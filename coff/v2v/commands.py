@@ -43,6 +43,7 @@ def add_commands(subparsers) -> None:
     receiver.add_argument("--value-bound", type=float, default=None,
                           help="max |feature| accepted (default: 4 x p99.99 of the own non-zero features)")
     receiver.add_argument("--score-threshold", type=float, default=0.1)
+    receiver.add_argument("--overwrite", action="store_true", help="replace an earlier run's stats and predictions in --out")
     receiver.add_argument("--wait-senders", type=int, default=0,
                           help="lock-step start: wait until this many senders are alive")
     receiver.set_defaults(func=_receiver)
@@ -101,6 +102,6 @@ def _receiver(args) -> int:
         fusion=args.fusion, budget_ms=args.budget_ms, listen=args.listen, connect=args.connect,
         frames=args.frames, clock=args.clock, weights=args.weights, device=args.device,
         score_threshold=args.score_threshold, key_template=args.key_expr, wait_senders=args.wait_senders,
-        checks=checks, allow_remote=args.allow_remote))
+        checks=checks, allow_remote=args.allow_remote, overwrite=args.overwrite))
     print(f"receiver processed {n} frames; stats in {args.out}/stats.jsonl")
     return 0

@@ -235,6 +235,7 @@ class ReceiverConfig:
     checks: CheckConfig = field(default_factory=CheckConfig)
     fusion_cfg: FusionConfig = field(default_factory=FusionConfig)
     allow_remote: bool = False
+    overwrite: bool = False  # replace the stats and predictions of an earlier run in ``out``
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
@@ -327,6 +328,9 @@ def run_receiver(cfg: ReceiverConfig) -> int:
     above = next((p for p in (out / "predictions", out, *out.parents) if p.exists()), None)
     if above is not None and not above.is_dir():
         raise DataError(above, "--out", "is a file, expected a folder")
+    if (out / "stats.jsonl").exists() and not cfg.overwrite:
+        raise DataError(out / "stats.jsonl", "--out", "an earlier receiver run is there; pass --overwrite to "
+                                                      "replace it, or choose another --out")
     check_endpoints(cfg.listen, cfg.allow_remote, "--listen")
     check_endpoints(cfg.connect, cfg.allow_remote, "--connect")
     clock = Clock(cfg.clock)

@@ -166,6 +166,15 @@ def test_receiver_trust_is_a_file(world, capsys):
     _one_error(capsys, "node", "--trust", str(pem), "is a file")
 
 
+def test_receiver_does_not_replace_an_earlier_run(world, capsys):
+    (world / "run" / "predictions").mkdir(parents=True)
+    (world / "run" / "stats.jsonl").write_text('{"frame": "000068"}\n')
+    before = _snapshot(world / "run")
+    assert main(_receiver(world)) == 2
+    _one_error(capsys, "node", "stats.jsonl", "--overwrite")
+    assert _snapshot(world / "run") == before
+
+
 def test_receiver_out_is_a_file(world, capsys):
     out = world / "run.txt"
     out.write_bytes(b"results")
