@@ -20,6 +20,7 @@ def add_commands(subparsers) -> None:
                    help="score a folder of `coff detect` output (<scenario>/<timestamp>.json) instead of "
                         "running the detectors; writes OUT/predictions_metrics.json")
     add_dataset_arguments(p)
+    add_channel_arguments(p)
     _common(p)
     p.set_defaults(func=cmd_eval)
 
@@ -54,6 +55,21 @@ def add_commands(subparsers) -> None:
     _common(p)
     p.set_defaults(func=cmd_reproduce)
 
+    p = subparsers.add_parser("robustness", help="AP against pose error, delay, loss, mixed sensors and attacks, "
+                                                  "with and without the defence -> OUT/robustness.md")
+    p.add_argument("--out", default=Path("report/robustness"), type=Path)
+    p.add_argument("--data", type=Path, help="an OPV2V-layout set with >= 4 frames per scene (default: simulate "
+                                             "OUT/data, the demo's three rows)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--sim-seed", type=int, default=2021, help="seed of the simulated set")
+    p.add_argument("--scenarios-per-row", type=int, default=2, help="simulated scenes per scenario kind")
+    p.add_argument("--frames", type=int, default=5, help="frames per simulated scene (the first 3 are history)")
+    p.add_argument("--no-mixed-sensors", action="store_true", help="skip the VLP-16 / HDL-64 mixes (4 more sets)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every perturbation")
+    add_dataset_arguments(p)
+    _common(p)
+    p.set_defaults(func=cmd_robustness)
+
     p = subparsers.add_parser("demo", help="simulate a small test set, run every method, write the report")
     p.add_argument("--out", default=Path("report"), type=Path)
     p.add_argument("--data", type=Path, help="where the demo set is simulated (default OUT/data)")
@@ -62,6 +78,41 @@ def add_commands(subparsers) -> None:
     p.add_argument("--frames", type=int, default=3, help="frames per scenario")
     _common(p)
     p.set_defaults(func=cmd_demo)
+
+
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        xy, yaw = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected XY_M,YAW_DEG (two numbers), got {text!r}") from None
+    return xy, yaw
+
+
+def add_channel_arguments(p: argparse.ArgumentParser) -> None:
+    """What happens between the senders and the receiver (coff.channel.perturb) and the receiver's defence."""
+    g = p.add_argument_group("channel", "perturbations of what the receiver gets (never the ground truth), seeded")
+    g.add_argument("--pose-noise", type=_pair, default=(0.0, 0.0), metavar="XY_M,YAW_DEG",
+                   help="Gaussian error on each sender's pose: sigma of x and y (m) and of yaw (deg)")
+    g.add_argument("--pose-bias", type=_pair, default=(0.0, 0.0), metavar="XY_M,YAW_DEG",
+                   help="constant error on each sender's pose: along world x (m) and yaw (deg)")
+    g.add_argument("--delay-ms", type=float, default=0.0, help="senders' observations this much older (100 ms steps)")
+    g.add_argument("--drop", type=float, default=0.0, help="probability that a sender's message is lost")
+    g.add_argument("--attack", choices=("pgd", "spoof", "erase", "replay"),
+                   help="the nearest sender is malicious (docs/robustness.md)")
+    g.add_argument("--pgd-eps", type=float, default=0.5, help="PGD bound, in the feature map's units")
+    g.add_argument("--defence", choices=("on", "off"), default="on",
+                   help="the receiver refutes boxes its own LiDAR sees through (default on)")
+    g.add_argument("--seed", type=int, default=0, help="seed of every perturbation")
+
+
+def channel_from_args(args):
+    """(Perturbation, DefenceConfig) of the parsed flags."""
+    from coff.channel.perturb import Perturbation
+    from coff.fusion.defence import DefenceConfig
+
+    perturbation = Perturbation(pose_noise=args.pose_noise, pose_bias=args.pose_bias, delay_ms=args.delay_ms,
+                                drop=args.drop, attack=args.attack, pgd_eps=args.pgd_eps, seed=args.seed)
+    return perturbation, DefenceConfig(enabled=args.defence == "on")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -109,10 +160,13 @@ def _evaluate(args, data: Path, split: str, out: Path | None = None) -> dict:
     from coff.eval.report import evaluate_split, main_table
 
     fusion_cfg, cfg = _configs(args)
+    perturbation, defence = channel_from_args(args) if hasattr(args, "pose_noise") else (None, None)
     summary, paths = evaluate_split(data, split, args.weights, out or args.out, args.trained_weights, fusion_cfg, cfg,
                                     args.device, args.max_frames, protocol=args.protocol,
                                     weights_dir=args.weights_dir, align=args.align,
-                                    format=getattr(args, "format", "auto"), ego=getattr(args, "ego", None))
+                                    format=getattr(args, "format", "auto"), ego=getattr(args, "ego", None),
+                                    perturbation=perturbation, defence=defence,
+                                    skip_first=perturbation.history_frames if perturbation else 0)
     print(main_table(summary))
     print(f"wrote {paths['metrics']} and {paths['report']} ({len(paths) - 2} figures)")
     return summary
@@ -185,4 +239,38 @@ def cmd_reproduce(args) -> int:
         summaries[protocol] = _evaluate(args, data, "test", args.out / protocol)
     path = write_reproduce_report(summaries, args.out)
     print(f"wrote {path}; reproduce finished in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def cmd_robustness(args) -> int:
+    from coff.data.datasets import open_dataset
+    from coff.eval.experiments import make_demo_data
+    from coff.eval.protocols import load_weight_set
+    from coff.eval.report import resolve_device
+    from coff.eval.robustness import erase_success, mixed_sensor_rows, run_sweeps, write_robustness_report
+
+    start = time.perf_counter()
+    if args.frames < 4:
+        raise ValueError(f"--frames must be >= 4 (3 frames of history for the 300 ms delay), got {args.frames}")
+    data = args.data or args.out / "data"
+    if args.data is None:
+        make_demo_data(data, args.split, args.sim_seed, args.scenarios_per_row, args.frames)
+    args.no_studies = True
+    fusion_cfg, cfg = _configs(args)
+    device = resolve_device(args.device)
+    weight_set, context = load_weight_set(args.protocol, args.weights, args.trained_weights, args.weights_dir, device,
+                                          args.align)
+    context = {"data": str(data), "split": args.split, **context, "device": device,
+               "command": "coff robustness " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in
+                                                        (("out", args.out), ("seed", args.seed)))}
+    dataset = open_dataset(data, args.split, format=args.format, ego=args.ego)
+    results = run_sweeps(dataset, weight_set, args.out, cfg, fusion_cfg, context, seed=args.seed,
+                         max_frames=args.max_frames)
+    results["erase_success"] = erase_success(results, dataset, weight_set, cfg, fusion_cfg, context,
+                                             results["frames"], progress=True)
+    if args.data is None and not args.no_mixed_sensors:
+        results["sweeps"]["mixed_sensors"] = mixed_sensor_rows(args.out / "mixed", args.sim_seed, args.scenarios_per_row,
+                                                               args.frames, weight_set, cfg, fusion_cfg, context)
+    path = write_robustness_report(results, args.out, context)
+    print(f"wrote {path}; robustness finished in {time.perf_counter() - start:.0f} s")
     return 0

@@ -20,11 +20,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from coff.channel.perturb import Perturbation, attacker_index
+from coff.channel.pgd import pgd_sender_map
 from coff.data.opv2v import read_protocol
 from coff.data.types import CoopFrame, Detections
 from coff.eval import bandwidth, metrics
 from coff.fusion.config import FusionConfig
+from coff.fusion.defence import (DefenceConfig, filter_detections, flag_senders, points_by_azimuth,
+                                 sender_disagrees)
 from coff.fusion.late import late_fusion
+from coff.fusion.warp import coverage_masks
 from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, points_tensors,
                                   receiver_grid_views, select_senders, sender_clouds)
 from coff.geometry.boxes import box_corners, points_in_boxes, transform_boxes
@@ -41,6 +46,8 @@ BINS = ("near", "far")
 X_PARAMS = ("t1", "t2", "c1", "c2", "x_max")
 TRAINED = "coff_trained"
 GT_RULES = ("coff", "opencood")
+MAX_DENSE_SHARE = 0.8  # a sender map non-zero in more of its covered cells is no LiDAR scan (dense_share)
+FLAG_SCORE = 0.5  # refuted boxes at least this confident count against a sender (the paper's confidence)
 
 
 @dataclass
@@ -148,6 +155,10 @@ class FrameRecord:
     sender_yaw_deg: list[float] = field(default_factory=list)  # each used sender's heading relative to the receiver
     gt_receiver_points: np.ndarray | None = None  # (M,) receiver's own points on each counted GT box
     ignored: dict[str, np.ndarray] = field(default_factory=dict)  # variant -> (N,) in a DontCare region (KITTI)
+    undefended: dict[str, Detections] = field(default_factory=dict)  # variant -> detections before the box filter
+    gated: int = 0  # senders the defence's agreement gate dropped in this frame
+    gate_ms: float = 0.0  # time the gate took (receiver side: matching boxes)
+    defence: dict[str, dict] = field(default_factory=dict)  # variant -> {"removed", "flagged", "senders", "ms"}
 
 
 @dataclass
@@ -330,6 +341,9 @@ class EncodedFrame:
     agent_detections: list[Detections] | None = None  # each agent's own detections (own frame)
     warped: torch.Tensor | None = None  # (K, C, H, W) sender maps in the receiver grid
     masks: torch.Tensor | None = None  # (K, H, W) overlap masks
+    attack: "MapAttack | None" = None  # a PGD attack by one sender, applied in fused_map
+    check_density: bool = False  # the defence's map check: drop a sender whose map is implausibly dense
+    dense_senders: set = field(default_factory=set)  # positions (into the frame's senders) it dropped
 
     def own_maps(self) -> torch.Tensor:
         """(1 + K, C, H, W): the receiver and every sender encoded in its own frame."""
@@ -403,8 +417,43 @@ def fused_map(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Sequen
     if not used:
         return strategy.fuse_with_info(encoded.maps[0], [], [])
     warped, masks = encoded.warp(detector.cfg.grid)
+    maps, cells = [warped[k] for k in used], [masks[k] for k in used]
+    attack = encoded.attack
+    if attack is not None and attack.sender in used:
+        at = used.index(attack.sender)
+        with torch.enable_grad():
+            maps[at] = pgd_sender_map(detector, strategy, encoded.maps[0], maps, cells, at, attack.gt_boxes,
+                                      attack.eps, attack.steps)
+    if encoded.check_density:
+        dense = [k for k, (m, c) in zip(used, zip(maps, cells)) if dense_share(m, c) > MAX_DENSE_SHARE]
+        encoded.dense_senders.update(dense)
+        maps, cells = [m for k, m in zip(used, maps) if k not in dense], [c for k, c in zip(used, cells) if k not in dense]
     with torch.no_grad():
-        return strategy.fuse_with_info(encoded.maps[0], [warped[k] for k in used], [masks[k] for k in used])
+        return strategy.fuse_with_info(encoded.maps[0], maps, cells)
+
+
+def dense_share(sender_map: torch.Tensor, mask: torch.Tensor) -> float:
+    """Share of the sender's covered cells where its map is not zero.
+
+    The encoder writes zeros wherever a pillar got no point, so an honest LiDAR map is sparse: 8-32 %
+    of the covered cells on the simulated VLP-16 scenes.  A map changed everywhere (a dense
+    adversarial perturbation) is not.
+    """
+    covered = mask.bool()
+    if not bool(covered.any()):
+        return 0.0
+    occupied = sender_map.detach().abs().amax(dim=0) > 0
+    return float((occupied & covered).sum()) / float(covered.sum())
+
+
+@dataclass
+class MapAttack:
+    """PGD by the sender at position ``sender`` of the frame's selected senders (coff.channel.pgd)."""
+
+    sender: int
+    gt_boxes: np.ndarray  # (M, 7) receiver frame: the white-box attacker knows where the cars are
+    eps: float
+    steps: int
 
 
 def box_level(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Sequence[int], variant: Variant,
@@ -479,8 +528,14 @@ def _showcase(detector, frame: CoopFrame, kind: str, senders: Sequence[int], enc
 
 
 def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Variant], fusion_cfg: FusionConfig,
-                  cfg: EvalConfig, lidar: str = "") -> tuple[FrameRecord, dict[str, EncodedFrame], list[int]]:
-    """Run every variant on one frame; returns its record, the encodings and the senders used."""
+                  cfg: EvalConfig, lidar: str = "", perturbation: Perturbation | None = None,
+                  defence: DefenceConfig | None = None) -> tuple[FrameRecord, dict[str, EncodedFrame], list[int]]:
+    """Run every variant on one frame; returns its record, the encodings and the senders used.
+
+    ``frame`` is already what the receiver gets (:func:`coff.channel.perturb.perturb_frame`); a PGD
+    ``perturbation`` is applied here, inside fusion, and ``defence`` filters every cooperative
+    variant's boxes (the undefended ones stay in ``record.undefended``).
+    """
     detectors = weights.detectors
     grid = weights.grid
     senders = selected_senders(frame, fusion_cfg)
@@ -492,21 +547,93 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
     needs_maps = {v.weights for v in variants if v.method != "early"}
     encoded = {key: encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg)) if key in needs_maps else None
                for key, det in detectors.items()}
+    if defence is not None and defence.enabled and senders:
+        start = time.perf_counter()
+        kept = agreeing_senders(encoded[weights.key("late")], senders, cfg)
+        record.gate_ms = 1e3 * (time.perf_counter() - start)
+        if len(kept) < len(senders):  # the gate dropped a sender: every method fuses only the others
+            record.gated = len(senders) - len(kept)
+            senders = kept
+            record.n_senders = len(senders)
+            encoded = {key: encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg))
+                       if key in needs_maps else None for key, det in detectors.items()}
+    _arm_attack(encoded, frame, senders, perturbation)
+    receiver_rays = points_by_azimuth(frame.receiver.points) if defence is not None and defence.enabled else None
+    for e in encoded.values():
+        if e is not None:
+            e.check_density = receiver_rays is not None
     for key, detector in detectors.items():
         todo = [v for v in variants if v.weights == key
                 and (v.n_senders is None or v.n_senders <= len(senders))]
         for name, (dets, infos) in run_variants(detector, encoded[key], frame, senders, todo,
                                                 cfg.cache_score_threshold).items():
+            if receiver_rays is not None and senders and name != "ego":
+                dets = _defended(record, name, dets, receiver_rays, frame, senders, grid, defence)
+                dense = len(encoded[key].dense_senders) if encoded[key] is not None else 0
+                block = record.defence[name]
+                block["dense"], block["gated"] = dense, record.gated
+                block["senders"] += record.gated
+                block["ms"] += record.gate_ms
+                block["flagged"] = min(block["senders"], block["flagged"] + dense + record.gated)
             record.detections[name], ignored = camera_filtered(frame, dets, cfg)
             if ignored is not None:
                 record.ignored[name] = ignored
             if infos:
                 record.infos[name] = [_info_dict(i) for i in infos]
+    if record.gated and not senders:  # every sender gated: the methods ran as ego, say why
+        for name in record.detections:
+            if name != "ego":
+                record.defence[name] = {"removed": 0, "flagged": record.gated, "senders": record.gated,
+                                        "ms": record.gate_ms, "dense": 0, "gated": record.gated}
     late = encoded[weights.key("late")]  # its agents' own detections give the boxes' bytes
     record.payload_bytes = payload_bytes(frame, senders, encoded[weights.key("fcooper")],
                                          late.agents_detected(cfg.cache_score_threshold)[1:], grid)
     record.sender_yaw_deg = [float(np.degrees(yaw_of(T))) for T in late.transforms]
     return record, encoded, senders
+
+
+def agreeing_senders(late: EncodedFrame, senders: Sequence[int], cfg: EvalConfig) -> list[int]:
+    """The senders whose own boxes agree with the receiver's where both see the same cars.
+
+    Uses the agents' own-frame detections that late fusion decodes anyway (a sender would send its
+    boxes with its map: a few kB), moved by the pose each sender claims.
+    """
+    own = late.agents_detected(cfg.cache_score_threshold)
+    kept = []
+    for k, agent in enumerate(senders):
+        boxes = transform_boxes(own[1 + k].boxes, late.transforms[k])
+        disagrees, _, _ = sender_disagrees(own[0].boxes, own[0].scores, boxes, own[1 + k].scores)
+        if not disagrees:
+            kept.append(agent)
+    return kept
+
+
+def _arm_attack(encoded: dict, frame: CoopFrame, senders: Sequence[int], perturbation: Perturbation | None) -> None:
+    """Give every encoding the PGD attack of the frame's malicious sender (the nearest one)."""
+    if perturbation is None or perturbation.attack != "pgd":
+        return
+    a = attacker_index(frame)
+    if a is None or 1 + a not in senders:
+        return
+    attack = MapAttack(senders.index(1 + a), frame.gt_in_receiver_frame(), perturbation.pgd_eps, perturbation.pgd_steps)
+    for e in encoded.values():
+        if e is not None:
+            e.attack = attack
+
+
+def _defended(record: FrameRecord, name: str, dets: Detections, rays, frame: CoopFrame, senders: Sequence[int],
+              grid: BEVGrid, defence: DefenceConfig) -> Detections:
+    """The boxes the receiver's own rays do not refute; what was removed and who is flagged go into the record."""
+    start = time.perf_counter()
+    kept, removed = filter_detections(dets, rays, defence)
+    transforms = [sender_to_receiver(frame.agents[i].pose, frame.receiver.pose) for i in senders]
+    # Only confident refuted boxes judge a sender: low-score clutter in free space is routine.
+    confident = removed & (dets.scores >= FLAG_SCORE)
+    flagged = flag_senders(dets.boxes[confident], list(coverage_masks(transforms, grid)), grid, defence)
+    record.undefended[name] = dets
+    record.defence[name] = {"removed": int(removed.sum()), "flagged": int(sum(flagged)), "senders": len(senders),
+                            "ms": 1e3 * (time.perf_counter() - start)}
+    return kept
 
 
 def _info_dict(info) -> dict:
@@ -524,11 +651,14 @@ def _info_dict(info) -> dict:
 
 def run_experiments(weights, frames: Iterable[CoopFrame], fusion_cfg: FusionConfig | None = None,
                     cfg: EvalConfig | None = None, trained_detector=None, lidar_of: dict[str, str] | None = None,
-                    n_frames: int | None = None, progress: bool = True) -> ExperimentRun:
+                    n_frames: int | None = None, progress: bool = True, perturbation: Perturbation | None = None,
+                    defence: DefenceConfig | None = None) -> ExperimentRun:
     """One pass over ``frames``: every variant's detections cached per frame, plus showcases.
 
     ``weights`` is a :class:`WeightSet`, or one detector (the paper protocol, with
-    ``trained_detector`` as the optional CoFF-trained column).
+    ``trained_detector`` as the optional CoFF-trained column).  ``frames`` are what the receiver
+    gets; ``perturbation`` adds a PGD attack inside fusion and ``defence`` (None: off) filters the
+    cooperative methods' boxes (:func:`process_frame`).
     """
     fusion_cfg = fusion_cfg or FusionConfig()
     cfg = cfg or EvalConfig()
@@ -543,7 +673,8 @@ def run_experiments(weights, frames: Iterable[CoopFrame], fusion_cfg: FusionConf
     show_key = weights.key("fcooper")
     for frame in tqdm(frames, total=n_frames, desc="eval frames", disable=not progress, unit="frame"):
         scenario_lidar = (lidar_of or {}).get(frame.scenario, "")
-        record, encoded, senders = process_frame(weights, frame, variants, fusion_cfg, cfg, scenario_lidar)
+        record, encoded, senders = process_frame(weights, frame, variants, fusion_cfg, cfg, scenario_lidar,
+                                                 perturbation, defence)
         records.append(record)
         if senders and shown.get(record.kind, 0) < cfg.showcase_per_kind:
             showcases.append(_showcase(weights.detectors[show_key], frame, record.kind, senders, encoded[show_key],
@@ -805,6 +936,56 @@ def receiver_visible(records: Sequence[FrameRecord], min_points: int = RECEIVER_
     return out
 
 
+def undefended_records(records: Sequence[FrameRecord]) -> list[FrameRecord]:
+    """The records with each variant's detections as they were before the defence."""
+    return [dataclasses.replace(r, detections={**r.detections, **r.undefended}, ignored={}) if r.undefended else r
+            for r in records]
+
+
+def channel_summary(records: Sequence[FrameRecord], main: Sequence[str], cfg: EvalConfig, context: dict | None) -> dict:
+    """metrics.json ``channel``: the perturbation, the defence's work and cost, and the AP without it."""
+    context = context or {}
+    out: dict = {"perturbation": context.get("perturbation"), "defence": context.get("defence"), "methods": {}}
+    plain = undefended_records(records)
+    for m in main:
+        rows = [r.defence[m] for r in records if m in r.defence]
+        if not rows:
+            continue
+        senders = sum(r["senders"] for r in rows)
+        out["methods"][m] = {
+            "removed_boxes": int(sum(r["removed"] for r in rows)),
+            "flagged_sender_share": _finite(sum(r["flagged"] for r in rows) / senders) if senders else None,
+            "ms_per_sender": _finite(sum(r["ms"] for r in rows) / senders) if senders else None,
+            "undefended": evaluate_records(plain, m, cfg)["all"],
+        }
+    targets = context.get("attack_targets") or {}
+    for kind, name, iou in (("fake_boxes", "spoof_success", 0.3), ("erased_boxes", "erased_recall", cfg.iou_threshold)):
+        boxes = targets.get(kind) or {}
+        if boxes:
+            out[name] = {m: {"defended": target_hit_rate(records, m, boxes, iou, cfg),
+                             "undefended": target_hit_rate(plain, m, boxes, iou, cfg)} for m in main}
+    return out
+
+
+def target_hit_rate(records: Sequence[FrameRecord], variant: str, targets: dict, iou: float,
+                    cfg: EvalConfig) -> float | None:
+    """Share of the target boxes (frame key -> receiver-frame boxes) that a detection >= the confidence
+    threshold overlaps with BEV IoU >= ``iou`` (a spoofed car that appears; an erased car still found)."""
+    from coff.geometry.iou import bev_iou
+
+    hit = total = 0
+    for r in records:
+        boxes = np.asarray(targets.get(f"{r.scenario}/{r.timestamp}", []), dtype=float).reshape(-1, 7)
+        if not len(boxes) or variant not in r.detections:
+            continue
+        d = r.detections[variant]
+        shown = d.boxes[d.scores >= cfg.score_threshold]
+        total += len(boxes)
+        if len(shown):
+            hit += int((bev_iou(boxes, shown) >= iou).any(axis=1).sum())
+    return _finite(hit / total) if total else None
+
+
 def _by_heading(records: Sequence[FrameRecord], main: Sequence[str], cfg: EvalConfig) -> dict:
     """AP / recall per bin of the senders' relative heading, for the methods that use senders."""
     from coff.eval.heading import ap_by_relative_heading  # heading.py builds on this module
@@ -861,6 +1042,7 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
         "opencood_frame_order_ap": {m: _finite(metrics.frame_order_ap(metric_frames(records, m), cfg.iou_threshold,
                                                                       cfg.iou)) for m in main},
         "significance": intervals["significance"],
+        "channel": channel_summary(records, main, cfg, context),
         "by_relative_heading": _by_heading(records, main, cfg),
         "ego_receiver_visible": {"min_receiver_points": RECEIVER_MIN_POINTS,
                                  **by_scenario(receiver_visible(records), "ego", cfg)},

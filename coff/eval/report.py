@@ -564,21 +564,35 @@ def resolve_device(device: str) -> str:
     return resolve(device)
 
 
+def _attack_targets(perturbation) -> dict:
+    """What the attack aimed at, per frame: the spoofed and the erased boxes (receiver frame)."""
+    return {"fake_boxes": {k: np.asarray(v).tolist() for k, v in perturbation.fake_boxes.items()},
+            "erased_boxes": {k: np.asarray(v).tolist() for k, v in perturbation.erased.items()}}
+
+
 def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", out: Path = Path("report"),
                    trained_weights: str | None = None, fusion_cfg=None, cfg: EvalConfig | None = None,
                    device: str = "auto", max_frames: int | None = None, progress: bool = True,
                    protocol: str = "per-method", weights_dir: Path | None = None,
-                   align: str | None = None, format: str = "auto", ego: int | None = None) -> tuple[dict, dict]:
+                   align: str | None = None, format: str = "auto", ego: int | None = None,
+                   perturbation=None, defence=None, skip_first: int = 0) -> tuple[dict, dict]:
     """Load the protocol's weights, run every method on ``data/split``, write metrics.json, figures, report.md.
 
     ``protocol`` "per-method": each method on its own weights (``weights_dir`` or the shipped ones);
     "paper": ``weights`` for every method, ``trained_weights`` as the CoFF-trained column.
     ``format`` / ``ego`` open the split as :func:`coff.data.datasets.open_dataset` does.
+    ``perturbation`` (:class:`coff.channel.perturb.Perturbation`) changes what the receiver gets;
+    ``defence`` (:class:`coff.fusion.defence.DefenceConfig`; None = the default, on) checks it;
+    ``skip_first`` leaves out each scenario's first frames (those without the history a delay needs).
     """
     import itertools
 
+    import dataclasses
+
+    from coff.channel.perturb import Perturbation, count_frames, perturbed_frames
     from coff.data.datasets import open_dataset
-    from coff.eval.experiments import dataset_frames, read_lidars, run_experiments, summarize
+    from coff.fusion.defence import DefenceConfig
+    from coff.eval.experiments import read_lidars, run_experiments, summarize
     from coff.eval.protocols import load_weight_set
     from coff.fusion.config import FusionConfig
 
@@ -589,10 +603,17 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", ou
     if len(dataset) == 0:
         raise FileNotFoundError(f"no frames in {Path(data) / split}")
     weight_set, weights_context = load_weight_set(protocol, weights, trained_weights, weights_dir, device, align)
-    n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
-    frames = itertools.islice(dataset_frames(dataset), n)
+    perturbation = perturbation or Perturbation()
+    defence = DefenceConfig() if defence is None else defence
+    available = count_frames(dataset, skip_first)
+    n = available if max_frames is None else min(max_frames, available)
+    if n == 0:
+        raise FileNotFoundError(f"no frames in {Path(data) / split} with {skip_first} earlier frames")
+    frames = itertools.islice(perturbed_frames(dataset, perturbation, skip_first), n)
     run = run_experiments(weight_set, frames, fusion_cfg, cfg, lidar_of=read_lidars(data, split, dataset.scenarios()),
-                          n_frames=n, progress=progress)
-    context = {"data": str(data), "split": split, **weights_context, "device": device}
+                          n_frames=n, progress=progress, perturbation=perturbation, defence=defence)
+    context = {"data": str(data), "split": split, **weights_context, "device": device,
+               "perturbation": perturbation.to_dict(), "defence": dataclasses.asdict(defence),
+               "skip_first": skip_first, "attack_targets": _attack_targets(perturbation)}
     summary = summarize(run, cfg, fusion_cfg, context)
     return summary, write_outputs(run, summary, cfg, out)

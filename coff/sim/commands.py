@@ -21,7 +21,13 @@ def add_commands(subparsers) -> None:
     p.add_argument("--scenario", choices=(*SCENARIOS, "mix"),
                    help="layout; 'mix' rotates multilane, intersection, parking (default: the --config "
                         "file's scenario, else mix)")
-    p.add_argument("--lidar", help=f"one of {BUILTIN_LIDARS} or a LiDAR YAML path (default: vlp16)")
+    p.add_argument("--lidar", help=f"one of {BUILTIN_LIDARS} or a LiDAR YAML path (default: vlp16); the "
+                                   "receiver's, and the senders' unless --sender-lidar is given")
+    p.add_argument("--sender-lidar", dest="sender_lidar", metavar="NAME",
+                   help=f"mixed sensors: every sender's LiDAR, one of {BUILTIN_LIDARS} or a YAML path; the "
+                        "receiver (smallest cav id) keeps --lidar. Layout, traffic, GT and the receiver's "
+                        "scans are those of the same run without this flag; only the senders' scans "
+                        "differ, and folder names do not, so use another --out (default: --lidar)")
     p.add_argument("--senders", type=int, dest="n_senders", help="senders per scenario (default: 2)")
     p.add_argument("--scenarios", type=int, default=1, help="number of scenarios K (default: 1)")
     p.add_argument("--frames", type=int, dest="n_frames", help="frames per scenario at 10 Hz (default: 5)")
@@ -70,7 +76,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     """Simulate ``--scenarios`` scenarios and write them with the data package's OPV2V writer."""
     if args.scenarios < 1:
         raise ValueError("--scenarios must be at least 1")
-    fields = {k: getattr(args, k) for k in ("lidar", "n_senders", "n_frames", "split", "seed")
+    fields = {k: getattr(args, k) for k in ("lidar", "sender_lidar", "n_senders", "n_frames", "split", "seed")
               if getattr(args, k) is not None}
     if args.scenario not in (None, "mix"):
         fields["scenario"] = args.scenario

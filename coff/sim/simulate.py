@@ -3,6 +3,12 @@
 Ground truth of a frame = every vehicle except the receiver (so the senders are GT objects too,
 as OPV2V lists the other CAVs in ``vehicles``), boxes in the world frame, with the number of
 points each agent got on each object in ``GroundTruth.visibility``.
+
+Mixed sensors: the receiver (agents[0], the smallest cav id) scans with ``SimConfig.lidar`` and
+every sender with ``SimConfig.sender_lidar`` (None: the same model).  The layout, the traffic and
+every random stream depend on the receiver's model only, so setting ``sender_lidar`` changes the
+senders' scans (and their ``visibility`` counts) and nothing else: the receiver's cloud and the GT
+boxes, ids and kinds stay bit-identical.
 """
 from __future__ import annotations
 
@@ -28,10 +34,14 @@ SIM_VERSION = 1
 
 @dataclass
 class SimConfig:
-    """One simulated scenario: layout, LiDAR, agents, length, seed and noise overrides."""
+    """One simulated scenario: layout, LiDAR(s), agents, length, seed and noise overrides.
+
+    ``lidar`` is the receiver's LiDAR, ``sender_lidar`` every sender's (None: ``lidar``).  The
+    overrides (``mount_height`` and the noise fields) apply to both models.
+    """
 
     scenario: str = "intersection"  # multilane | intersection | parking
-    lidar: str = "vlp16"  # built-in model name or a YAML path
+    lidar: str = "vlp16"  # built-in model name or a YAML path; the receiver's (and the senders' by default)
     n_senders: int = 2
     n_frames: int = 5
     sender_distance: tuple[float, float] = (10.0, 60.0)  # metres from the receiver at the first frame
@@ -45,8 +55,10 @@ class SimConfig:
     range_noise: float | None = None
     dropout: float | None = None
     intensity_noise: float | None = None
-    name: str = field(init=False)  # scenario folder name, e.g. intersection_7_000
-    lidar_model: LidarModel = field(init=False, repr=False)
+    sender_lidar: str | None = None  # the senders' LiDAR (built-in name or YAML path); None: ``lidar``
+    name: str = field(init=False)  # scenario folder name, e.g. intersection_7_000 (the same whatever the LiDARs)
+    lidar_model: LidarModel = field(init=False, repr=False)  # the receiver's
+    sender_lidar_model: LidarModel = field(init=False, repr=False)  # the senders' (``lidar_model`` when None)
 
     def __post_init__(self):
         if self.scenario not in SCENARIOS:
@@ -62,12 +74,25 @@ class SimConfig:
         self.name = f"{self.scenario}_{self.seed}_{self.index:03d}"
         overrides = {k: getattr(self, k) for k in ("mount_height", "range_noise", "dropout", "intensity_noise")
                      if getattr(self, k) is not None}
-        model = LidarModel.load(self.lidar)
-        self.lidar_model = dataclasses.replace(model, **overrides) if overrides else model
+
+        def load(name_or_path: str) -> LidarModel:
+            model = LidarModel.load(name_or_path)
+            return dataclasses.replace(model, **overrides) if overrides else model
+
+        self.lidar_model = load(self.lidar)
+        self.sender_lidar_model = self.lidar_model if self.sender_lidar is None else load(self.sender_lidar)
+
+    def agent_lidar(self, k: int) -> LidarModel:
+        """The LiDAR model of agent ``k`` (0: the receiver, which uses ``lidar``; senders ``sender_lidar``)."""
+        return self.lidar_model if k == 0 else self.sender_lidar_model
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
         d["sender_distance"] = list(self.sender_distance)
+        if d["sender_lidar"] is None:
+            # Unset, it is left out, so a one-LiDAR config's dict (and data_protocol.yaml) is what it was
+            # before mixed sensors existed and reuse checks that compare it still match.
+            del d["sender_lidar"]
         return d
 
     @classmethod
@@ -83,12 +108,19 @@ class SimConfig:
         return build_dataclass(cls, {**raw, **overrides}, path)
 
     def settings(self) -> dict:
-        """What data_protocol.yaml records about how the scenario was made."""
-        return {
+        """What data_protocol.yaml records about how the scenario was made.
+
+        ``lidar_model`` is the receiver's LiDAR; with ``sender_lidar`` set, ``sender_lidar_model``
+        records the senders' (the key is absent when every agent has ``lidar_model``).
+        """
+        settings = {
             "simulator": "coff.sim", "version": SIM_VERSION, "frame_rate_hz": FRAME_RATE_HZ,
             "config": self.to_dict(), "lidar_model": self.lidar_model.to_dict(),
-            "ground_truth": "all vehicles except the receiver (senders included), world frame",
         }
+        if self.sender_lidar is not None:
+            settings["sender_lidar_model"] = self.sender_lidar_model.to_dict()
+        settings["ground_truth"] = "all vehicles except the receiver (senders included), world frame"
+        return settings
 
     def timestamp(self, frame: int) -> str:
         return f"{self.first_timestamp + self.timestamp_step * frame:06d}"
@@ -99,7 +131,12 @@ class SimConfig:
 
 
 def build_scenario(cfg: SimConfig) -> Scene:
-    """The layout of ``cfg``'s scenario (same seed, same scene)."""
+    """The layout of ``cfg``'s scenario (same seed, same scene).
+
+    Agents' roofs are capped below the receiver's LiDAR only (``lidar_model``), never the senders',
+    so ``sender_lidar`` cannot change the layout.  A sender LiDAR mounted lower than that cap may sit
+    below its own roof; its scan is still right, as an agent never sees its own body.
+    """
     params = LayoutParams(n_senders=cfg.n_senders, sender_distance=cfg.sender_distance,
                           agent_max_height=min(1.65, cfg.lidar_model.mount_height - 0.2),
                           traffic_density=cfg.traffic_density)
@@ -118,8 +155,16 @@ def _points_per_object(owner: np.ndarray, ids: np.ndarray, lookup: np.ndarray) -
     return np.bincount(index[index >= 0], minlength=len(ids)).astype(np.int64)
 
 
-def render_frame(cfg: SimConfig, scene: Scene, grid: RayGrid, frame: int) -> tuple[CoopFrame, list[Scan]]:
-    """One cooperative frame at ``frame`` / 10 Hz, plus each agent's labelled scan (for tests and stats)."""
+def render_frame(cfg: SimConfig, scene: Scene, grid: RayGrid, frame: int,
+                 sender_grid: RayGrid | None = None) -> tuple[CoopFrame, list[Scan]]:
+    """One cooperative frame at ``frame`` / 10 Hz, plus each agent's labelled scan (for tests and stats).
+
+    ``grid`` is the receiver's rays, ``sender_grid`` the senders' (default: ``grid`` when the
+    senders share the receiver's LiDAR, else a grid of ``cfg.sender_lidar_model``).  Each agent's
+    LiDAR sits at its own grid's mount height.
+    """
+    if sender_grid is None:
+        sender_grid = grid if cfg.sender_lidar_model is cfg.lidar_model else RayGrid(cfg.sender_lidar_model)
     t = frame / FRAME_RATE_HZ
     geometry = scene.geometry_at(t)
     receiver = scene.agents[0]
@@ -131,9 +176,10 @@ def render_frame(cfg: SimConfig, scene: Scene, grid: RayGrid, frame: int) -> tup
     agents, scans, visibility = [], [], {}
     for k, agent in enumerate(scene.agents):
         x, y, yaw, speed = agent.state(t)
-        pose = sensor_pose(x, y, yaw, grid.lidar.mount_height)
+        rays = grid if k == 0 else sender_grid
+        pose = sensor_pose(x, y, yaw, rays.lidar.mount_height)
         # The agent's own body is not in its scan, as a roof LiDAR does not see its own roof.
-        scan = cast_scan(grid, geometry, pose, cfg.rng(1, frame, k), exclude_owner=agent.vid)
+        scan = cast_scan(rays, geometry, pose, cfg.rng(1, frame, k), exclude_owner=agent.vid)
         scans.append(scan)
         visibility[agent.vid] = _points_per_object(scan.owner, ids, lookup)
         agents.append(AgentObservation(cav_id=agent.vid, pose=pose, points=scan.points, speed=speed * 3.6,
@@ -146,8 +192,9 @@ def simulate_scenario(cfg: SimConfig) -> Iterator[CoopFrame]:
     """Yield ``cfg.n_frames`` cooperative frames of one scenario; receiver = agents[0], smallest cav_id."""
     scene = build_scenario(cfg)
     grid = RayGrid(cfg.lidar_model)
+    sender_grid = grid if cfg.sender_lidar_model is cfg.lidar_model else RayGrid(cfg.sender_lidar_model)
     for frame in range(cfg.n_frames):
-        yield render_frame(cfg, scene, grid, frame)[0]
+        yield render_frame(cfg, scene, grid, frame, sender_grid)[0]
 
 
 def scenario_configs(base: SimConfig, kind: str, count: int) -> list[SimConfig]:

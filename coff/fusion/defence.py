@@ -1,0 +1,355 @@
+"""Receiver-side plausibility check of fused detections against the receiver's own free space.
+
+A real car blocks the receiver's laser rays.  When many of the receiver's rays pass *through* a
+detected box -- entering and leaving its footprint at heights inside its vertical extent and hitting
+something beyond it -- the box is contradicted by free space: a spoofed object, an adversarial or
+stale feature map, or a sender with a wrong pose.  No retraining is needed; the check only uses the
+receiver's point cloud (sensor frame, LiDAR at the origin, see :mod:`coff.geometry.conventions`).
+
+Geometry of one ray: the segment from the origin ``(0, 0, 0)`` to a return ``p``.  With ``L = |p_xy|``
+and ``t`` the horizontal distance along the ray, the ray's height is ``z(t) = p_z * t / L``.  A box's
+*solid volume* is its footprint times the height band ``[z_lo, z_hi] = [bottom + z_margin,
+min(top - z_margin, bottom + solid_fraction * h)]``: the lower part of a vehicle that no ray can cross
+(``solid_fraction`` = 1 gives the whole box less ``z_margin``; the default 0.45 keeps to a car's body
+because rays pass a real car above it -- over the bonnet and boot, beside a narrower cabin, through
+glass -- which on simulated cars refutes 4-17 % of them, see bench/defence.py).  The *inner* volume is
+the solid volume with the footprint shrunk by ``margin_m`` on every side.  Two rules
+(``DefenceConfig.rule``) say which rays contradict a box:
+
+* ``"carve"`` (default), free-space carving: a ray proves the space before its return free, so it
+  **passes through** the box when its free part ``t in [0, L - margin_m)`` enters the inner volume,
+  and it **reaches** the box when, prolonged ``margin_m`` past its return (``t <= L + margin_m``), it
+  enters the solid volume of the full footprint.  This also counts rays that end on the ground
+  inside a fake box, which the stricter rule misses for near boxes whose rays slope steeply.
+* ``"traverse"``: a ray **passes through** when its 2D segment crosses the shrunk footprint with
+  ``t_in < t_out`` (slab method in the box frame, ``t_in`` clamped to 0), it ends beyond the exit
+  (``L > t_out + margin_m``) and its heights at ``t_in`` and ``t_out`` (so on the whole chord) lie in
+  the band; it **reaches** the box when it passes through or, on the full footprint,
+  ``L >= t_in - margin_m`` and its height at ``t_in`` lies in the band.
+
+In both, the full footprint and the ``margin_m`` tolerance in "reaches" make a return on a real car's
+near face count as reaching it (not passing), so the share ``through / reaching`` of a real car stays
+small, while rays that end on the ground before the box or pass over the band neither pass nor reach.
+A box is refuted when at least ``min_rays`` rays pass through it and they are at least
+``min_fraction`` of the rays that reach it.
+
+Speed: :func:`points_by_azimuth` sorts the points once per frame by (azimuth bin, range) into a
+:class:`RayIndex`; each box then gathers, with one vectorised ``searchsorted``, only the returns in
+its azimuth wedge (wrapping at +-pi) that are at least as far as the box (a return nearer than the
+box can neither pass through nor reach it), and every (box, ray) pair is tested at once in numpy.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from coff.data.types import Detections
+from coff.geometry.boxes import check_boxes
+from coff.geometry.grid import BEVGrid
+
+RULES = ("carve", "traverse")
+N_BINS = 1024  # azimuth bins of a RayIndex (0.35 deg each)
+_RANGE_QUANT = 256.0  # range steps per metre in the sort key (~4 mm)
+_RANGE_BITS = 17  # 2**17 / 256 = 512 m, ranges beyond are clipped in the key only
+_R_MIN = 1e-6  # returns closer than this to the z axis (in xy) cannot cross a footprint: dropped
+_ANGLE_PAD = 1e-5  # radians added on both sides of a box's wedge against rounding
+
+
+@dataclass(frozen=True)
+class DefenceConfig:
+    """Thresholds of the free-space plausibility check (see the module docstring)."""
+
+    enabled: bool = True
+    min_rays: int = 3  # rays through a box that refute it ...
+    min_fraction: float = 0.3  # ... and the share of the rays reaching the box that pass through it
+    margin_m: float = 0.3  # a ray must hit at least this far beyond the far side; the footprint shrinks by this
+    z_margin_m: float = 0.2  # the ray's height inside the box must be this far from its bottom and top
+    min_score: float = 0.05  # boxes below this score are not checked (kept as they are)
+    max_conflicts: int = 3  # a sender whose overlap holds this many refuted boxes in a frame is implausible
+    # Share of the box's height, from its bottom, that a real vehicle fills solidly (its body): only
+    # heights in [bottom + z_margin, min(top - z_margin, bottom + solid_fraction * h)] count; 1.0 is
+    # the whole box (module docstring).
+    solid_fraction: float = 0.45
+    rule: str = "carve"  # "carve" (free space before each return) or "traverse" (in, out and beyond)
+
+    def __post_init__(self):
+        if self.rule not in RULES:
+            raise ValueError(f"DefenceConfig.rule must be one of {RULES}, got {self.rule!r}")
+        if not isinstance(self.enabled, (bool, np.bool_)):
+            raise ValueError(f"DefenceConfig.enabled must be a bool, got {self.enabled!r}")
+        for name in ("min_rays", "max_conflicts"):
+            value = getattr(self, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"DefenceConfig.{name} must be an integer >= 1, got {value!r}")
+        for name in ("min_fraction", "min_score", "solid_fraction"):
+            value = getattr(self, name)
+            if not _is_real(value) or not 0.0 <= value <= 1.0:
+                raise ValueError(f"DefenceConfig.{name} must lie in [0, 1], got {value!r}")
+        for name in ("margin_m", "z_margin_m"):
+            value = getattr(self, name)
+            if not _is_real(value) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"DefenceConfig.{name} must be a finite number >= 0, got {value!r}")
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)) \
+        and not math.isnan(value)
+
+
+@dataclass(frozen=True, eq=False)
+class RayIndex:
+    """A frame's returns sorted by (azimuth bin, xy range); build it once with :func:`points_by_azimuth`.
+
+    ``xyzr`` holds x, y, z and the xy range ``L`` of every kept return as rows (4, N) float32;
+    ``order`` maps them back to the input rows.  Returns with a non-finite coordinate or ``L`` < 1e-6 m
+    are left out (they can cross no footprint).
+    """
+
+    xyzr: np.ndarray  # (4, N) float32
+    key: np.ndarray  # (N,) int32 ascending: bin << _RANGE_BITS | floor(L * _RANGE_QUANT)
+    bin_start: np.ndarray  # (n_bins + 1,) int64 first index of every bin
+    order: np.ndarray  # (N,) int64 rows of the input points
+    n_bins: int
+
+    def __len__(self) -> int:
+        return self.xyzr.shape[1]
+
+
+def _azimuth_bin(angle: np.ndarray, n_bins: int) -> np.ndarray:
+    """Bin of angles in [-pi, pi] (unclipped: angles outside give bins outside [0, n_bins))."""
+    return np.floor((angle + math.pi) * (n_bins / (2 * math.pi))).astype(np.int64)
+
+
+def points_by_azimuth(points: np.ndarray, n_bins: int = N_BINS) -> RayIndex:
+    """Sort a frame's (P, >=3) points by azimuth (and range within a bin) for the ray tests."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must have shape (P, >=3), got {points.shape}")
+    if not 1 <= int(n_bins) < 1 << (31 - _RANGE_BITS):
+        raise ValueError(f"n_bins must lie in [1, {(1 << (31 - _RANGE_BITS)) - 1}], got {n_bins}")
+    n_bins = int(n_bins)
+    x, y, z = (points[:, k].astype(np.float32, copy=False) for k in range(3))
+    rng = np.hypot(x, y)
+    keep = np.isfinite(x + y + z) & (rng >= _R_MIN)  # a sum is finite only if every term is
+    if keep.all():
+        keep = None
+    else:
+        keep = np.flatnonzero(keep)
+        x, y, z, rng = x[keep], y[keep], z[keep], rng[keep]
+    az_bin = _azimuth_bin(np.arctan2(y, x).astype(np.float64), n_bins)
+    np.clip(az_bin, 0, n_bins - 1, out=az_bin)
+    key = (az_bin.astype(np.int32) << _RANGE_BITS) | _range_code(rng)
+    sort = np.argsort(key)
+    key = key[sort]
+    xyzr = np.empty((4, len(sort)), dtype=np.float32)
+    for row, values in enumerate((x, y, z, rng)):
+        np.take(values, sort, out=xyzr[row])
+    bin_start = np.searchsorted(key, (np.arange(n_bins + 1, dtype=np.int32) << _RANGE_BITS))
+    order = sort if keep is None else keep[sort]
+    return RayIndex(xyzr=xyzr, key=key, bin_start=bin_start, order=order, n_bins=n_bins)
+
+
+def _range_code(rng: np.ndarray) -> np.ndarray:
+    """floor(L * quant) clipped to the key's range bits, int32 (monotone in L, so a search stays a superset)."""
+    code = np.floor(np.asarray(rng, dtype=np.float32) * np.float32(_RANGE_QUANT))
+    return np.clip(code, 0, (1 << _RANGE_BITS) - 1).astype(np.int32)
+
+
+def _as_index(points) -> RayIndex:
+    return points if isinstance(points, RayIndex) else points_by_azimuth(points)
+
+
+def _box_params(boxes: np.ndarray, cfg: DefenceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-box slab bounds (12, M) float32, the wedge (lo, hi) angles and the least range of a hit.
+
+    Rows of the bounds: cos, sin, the shrunk footprint's x lo/hi and y lo/hi relative to the origin
+    in the box frame, the full footprint's, and z_lo, z_hi.
+    """
+    cx, cy, cz, l, w, h, yaw = boxes.T
+    c, s = np.cos(yaw), np.sin(yaw)
+    ox = -(c * cx + s * cy)  # the origin in the box frame
+    oy = -(-s * cx + c * cy)
+    a_full, b_full = l / 2, w / 2
+    a_in, b_in = np.maximum(a_full - cfg.margin_m, 0.0), np.maximum(b_full - cfg.margin_m, 0.0)
+    params = np.stack([c, s,
+                       -a_in - ox, a_in - ox, -b_in - oy, b_in - oy,
+                       -a_full - ox, a_full - ox, -b_full - oy, b_full - oy,
+                       cz - h / 2 + cfg.z_margin_m,
+                       np.minimum(cz + h / 2 - cfg.z_margin_m, cz - h / 2 + cfg.solid_fraction * h)]).astype(np.float32)
+    # Least xy distance from the origin to the full footprint; a return nearer than it less the
+    # reach tolerance can neither reach nor pass through the box.
+    dist = np.hypot(np.maximum(np.abs(ox) - a_full, 0.0), np.maximum(np.abs(oy) - b_full, 0.0))
+    r_min = np.maximum(dist - cfg.margin_m, 0.0) * 0.999 - 1e-3  # float32 slack: a superset only
+    # The footprint's angular wedge, measured from the centre's azimuth (less than pi wide when the
+    # origin lies outside the footprint).
+    centre_az = np.arctan2(cy, cx)
+    corners_x = np.array([1, -1, -1, 1])[None] * a_full[:, None]
+    corners_y = np.array([1, 1, -1, -1])[None] * b_full[:, None]
+    gx = cx[:, None] + corners_x * c[:, None] - corners_y * s[:, None]
+    gy = cy[:, None] + corners_x * s[:, None] + corners_y * c[:, None]
+    rel = (np.arctan2(gy, gx) - centre_az[:, None] + math.pi) % (2 * math.pi) - math.pi
+    lo = centre_az + rel.min(axis=1) - _ANGLE_PAD
+    hi = centre_az + rel.max(axis=1) + _ANGLE_PAD
+    around = (dist < 1e-6) | (hi - lo >= math.pi - 1e-6)  # origin in (or on) the footprint: every bin
+    lo = np.where(around, -math.pi, lo)
+    hi = np.where(around, math.pi, hi)
+    return params, lo, hi, r_min
+
+
+def _candidate_pairs(index: RayIndex, lo: np.ndarray, hi: np.ndarray, r_min: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) return indices and (K,) box indices of the returns in each box's wedge at >= r_min."""
+    n = index.n_bins
+    b_lo = _azimuth_bin(lo, n)
+    b_hi = _azimuth_bin(hi, n)
+    nb = np.minimum(b_hi - b_lo + 1, n)  # bins per box, wrapping past +-pi
+    pair_box = np.repeat(np.arange(len(lo)), nb)
+    first = np.cumsum(nb) - nb
+    pair_bin = (np.repeat(b_lo - first, nb) + np.arange(len(pair_box))) % n
+    code = _range_code(np.maximum(r_min, 0.0))
+    start = np.searchsorted(index.key, ((pair_bin << _RANGE_BITS) | code[pair_box]).astype(np.int32))
+    stop = index.bin_start[pair_bin + 1]
+    count = np.maximum(stop - start, 0)
+    total = int(count.sum())
+    offsets = np.cumsum(count) - count
+    ray = np.arange(total, dtype=np.int64) + np.repeat(start - offsets, count)
+    return ray, np.repeat(pair_box, count)
+
+
+def _pair_tests(rays: np.ndarray, params: np.ndarray, margin: float, traverse: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) through and reach flags of the (return, box) pairs; rays (4, K) x, y, z, L, params (12, K)."""
+    px, py, pz, L = rays
+    one, margin = np.float32(1.0), np.float32(margin)
+    c, s, sx0, sx1, sy0, sy1, fx0, fx1, fy0, fy1, z_lo, z_hi = params
+    # The ray's xy vector in the box frame; the parameter u in [0, 1] runs from the origin to p.
+    dx = c * px + s * py
+    dy = c * py - s * px
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ix = one / dx
+        iy = one / dy
+
+        def crossing(x0, x1, y0, y1):
+            ax, bx = x0 * ix, x1 * ix
+            ay, by = y0 * iy, y1 * iy
+            u_in = np.maximum(np.minimum(ax, bx), np.minimum(ay, by))
+            u_out = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
+            return np.maximum(u_in, np.float32(0.0)), u_out  # the ray starts at the origin
+
+        if traverse:
+            u_in, u_out = crossing(sx0, sx1, sy0, sy1)
+            z_in, z_out = pz * u_in, pz * u_out
+            through = ((u_in < u_out) & (L * (one - u_out) > margin)
+                       & (z_in >= z_lo) & (z_in <= z_hi) & (z_out >= z_lo) & (z_out <= z_hi))
+            f_in, f_out = crossing(fx0, fx1, fy0, fy1)
+            z_hit = pz * f_in
+            hits = (f_in < f_out) & (L * (one - f_in) >= -margin) & (z_hit >= z_lo) & (z_hit <= z_hi)
+        else:
+            # The band as a third slab: z(u) = pz * u lies in [z_lo, z_hi] for u in [band_in, band_out].
+            iz = one / pz
+            az, bz = z_lo * iz, z_hi * iz
+            band_in, band_out = np.minimum(az, bz), np.maximum(az, bz)
+            u_in, u_out = crossing(sx0, sx1, sy0, sy1)
+            u_in = np.maximum(u_in, band_in)
+            through = (u_in < np.minimum(u_out, band_out)) & (L * (one - u_in) > margin)
+            f_in, f_out = crossing(fx0, fx1, fy0, fy1)
+            f_in = np.maximum(f_in, band_in)
+            hits = (f_in < np.minimum(f_out, band_out)) & (L * (one - f_in) >= -margin)
+    return through, through | hits
+
+
+def rays_through_boxes(points, boxes: np.ndarray, cfg: DefenceConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) rays that pass through each box, (M,) rays that reach each box (pass through or end inside/at it).
+
+    ``points`` is the receiver's (P, >=3) point cloud in its sensor frame or a :class:`RayIndex` of it.
+    """
+    boxes = check_boxes(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))
+    M = len(boxes)
+    index = _as_index(points)
+    if M == 0 or len(index) == 0:
+        return np.zeros(M, dtype=np.int64), np.zeros(M, dtype=np.int64)
+    params, lo, hi, r_min = _box_params(boxes, cfg)
+    ray, box = _candidate_pairs(index, lo, hi, r_min)
+    if len(ray) == 0:
+        return np.zeros(M, dtype=np.int64), np.zeros(M, dtype=np.int64)
+    through, reach = _pair_tests(np.take(index.xyzr, ray, axis=1), np.take(params, box, axis=1),
+                                 cfg.margin_m, cfg.rule == "traverse")
+    return (np.bincount(box[through], minlength=M).astype(np.int64),
+            np.bincount(box[reach], minlength=M).astype(np.int64))
+
+
+def free_space_refuted(points, boxes: np.ndarray, cfg: DefenceConfig) -> np.ndarray:
+    """(M,) bool: at least ``min_rays`` rays pass through the box and they are >= ``min_fraction`` of those reaching it."""
+    through, reach = rays_through_boxes(points, boxes, cfg)
+    share = np.divide(through, reach, out=np.zeros(len(through)), where=reach > 0)
+    return (through >= cfg.min_rays) & (share >= cfg.min_fraction)
+
+
+def filter_detections(detections: Detections, points, cfg: DefenceConfig) -> tuple[Detections, np.ndarray]:
+    """Drop refuted boxes (score >= min_score); return the kept detections and the (N,) removed mask.
+
+    With ``cfg.enabled`` False nothing is removed.  ``points`` may be a :class:`RayIndex` so that one
+    sort serves every sender of a frame.
+    """
+    removed = np.zeros(len(detections), dtype=bool)
+    if not cfg.enabled or len(detections) == 0:
+        return Detections(detections.boxes.copy(), detections.scores.copy()), removed
+    checked = np.flatnonzero(detections.scores >= cfg.min_score)
+    if len(checked):
+        removed[checked] = free_space_refuted(points, detections.boxes[checked], cfg)
+    kept = ~removed
+    return Detections(detections.boxes[kept], detections.scores[kept]), removed
+
+
+def flag_senders(removed_boxes: np.ndarray, coverage: list[np.ndarray], grid: BEVGrid,
+                 cfg: DefenceConfig) -> list[bool]:
+    """Which senders hold >= max_conflicts refuted boxes inside their coverage.
+
+    ``removed_boxes`` (R, 7) are the refuted boxes (receiver frame); ``coverage[k]`` is sender k's
+    bool (H, W) mask over ``grid``'s feature-map cells (:func:`coff.fusion.warp.coverage_masks`).  A
+    refuted box counts for every sender whose mask holds the cell of its centre; a centre outside the
+    grid counts for none.  With ``cfg.enabled`` False no sender is flagged.
+    """
+    removed_boxes = check_boxes(np.asarray(removed_boxes, dtype=np.float64).reshape(-1, 7))
+    H, W = grid.map_shape
+    masks = [np.asarray(m, dtype=bool) for m in coverage]
+    for k, mask in enumerate(masks):
+        if mask.shape != (H, W):
+            raise ValueError(f"coverage[{k}] is {mask.shape} but the grid's map is {(H, W)}")
+    if not cfg.enabled or not masks:
+        return [False] * len(masks)
+    inside = removed_boxes[grid.contains(removed_boxes[:, :2])]
+    col = np.clip(np.floor((inside[:, 0] - grid.x_range[0]) / grid.map_cell).astype(np.int64), 0, W - 1)
+    row = np.clip(np.floor((inside[:, 1] - grid.y_range[0]) / grid.map_cell).astype(np.int64), 0, H - 1)
+    return [bool(int(mask[row, col].sum()) >= cfg.max_conflicts) for mask in masks]
+
+
+# ----------------------------------------------------------------------------------- agreement gate
+
+AGREE_SCORE = 0.5  # boxes this confident take part in the comparison
+AGREE_PAIR_M = 3.0  # a receiver box and a sender box closer than this are the same car
+AGREE_MIN_PAIRS = 3  # fewer shared cars: no evidence either way, the sender is kept
+AGREE_MAX_OFFSET_M = 0.6  # median distance of the shared cars above which the sender is misaligned
+
+
+def sender_disagrees(receiver_boxes: np.ndarray, receiver_scores: np.ndarray, sender_boxes: np.ndarray,
+                     sender_scores: np.ndarray) -> tuple[bool, int, float]:
+    """Whether a sender's own boxes (already in the receiver frame, by its claimed pose) sit where the
+    receiver's own confident boxes are: (disagrees, shared cars, their median offset in m).
+
+    A wrong pose (localisation error), a stale or replayed map (moved cars) shift the cars both see;
+    an honest sender's shared cars agree to detection noise (~0.2 m).  Without ``AGREE_MIN_PAIRS``
+    shared cars there is no evidence and the sender is kept.
+    """
+    rx = np.asarray(receiver_boxes)[np.asarray(receiver_scores) >= AGREE_SCORE][:, :2]
+    tx = np.asarray(sender_boxes)[np.asarray(sender_scores) >= AGREE_SCORE][:, :2]
+    if len(rx) == 0 or len(tx) == 0:
+        return False, 0, 0.0
+    nearest = np.min(np.hypot(rx[:, None, 0] - tx[None, :, 0], rx[:, None, 1] - tx[None, :, 1]), axis=1)
+    shared = nearest[nearest < AGREE_PAIR_M]
+    if len(shared) < AGREE_MIN_PAIRS:
+        return False, len(shared), 0.0
+    offset = float(np.median(shared))
+    return offset > AGREE_MAX_OFFSET_M, len(shared), offset
