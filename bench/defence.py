@@ -5,8 +5,10 @@
 
 For every simulated frame (intersection, seed 1, test split) the receiver's own point cloud checks
 (a) the ground-truth boxes within ``--range`` m used as detections (honest: every refutation is a
-false rejection) and (b) ``--fakes`` fake cars placed in open road space the receiver sees (no GT car
-near, no return standing inside, road returns under it): each refuted fake is a caught spoof.
+false rejection; "jit" repeats it with each box moved like a detector's error: centre +- 0.3 m,
+yaw +- 0.05 rad, sizes +- 5 %, one sigma) and (b) ``--fakes`` fake cars placed in open road space
+the receiver sees (no GT car near, no return standing inside, road returns under it; fewer are
+placed where the road has no such room): each refuted fake is a caught spoof.
 Rows: the default config, then the other rule and ``solid_fraction`` 1.0 (the whole box height; with
 rule "traverse" that is the brief's literal geometry).  "seen" counts the fakes that at least
 ``min_rays`` of the receiver's rays reach (the others are hidden from it or between its beams, so no
@@ -14,7 +16,9 @@ free-space check can refute them).
 
 Timings are one-thread CPU: median wall and median process-CPU ms of ``filter_detections`` given a
 prebuilt ``RayIndex`` (one sort per frame serves every sender), and of ``points_by_azimuth``.
-Target: <= 10 ms per sender's worth of boxes (up to 100) on the 2-core CPU.  Prints; writes nothing.
+Target: <= 10 ms per sender's worth of boxes (up to 100) on the 2-core CPU.  The last lines time a
+stress case: 100 boxes all within 3-15 m of the receiver (more than fit on a road; every near box in
+open space holds thousands of the receiver's rays).  Prints; writes nothing.
 """
 from __future__ import annotations
 
@@ -77,7 +81,8 @@ def fake_boxes(points: np.ndarray, gt: np.ndarray, ground_z: float, count: int, 
     standing = _occupancy(points[points[:, 2] > ground_z + 0.1], cell, half)
     road = points[np.abs(points[:, 2] - ground_z) <= 0.08]
     # Sample offsets covering the footprint grown by 0.5 m, finer than the occupancy cells.
-    gl, gw = np.meshgrid(np.arange(-l / 2 - 0.5, l / 2 + 0.51, cell / 2), np.arange(-w / 2 - 0.5, w / 2 + 0.51, cell / 2))
+    gl, gw = np.meshgrid(np.arange(-l / 2 - 0.5, l / 2 + 0.51, cell / 2),
+                         np.arange(-w / 2 - 0.5, w / 2 + 0.51, cell / 2))
     offsets = np.stack([gl.ravel(), gw.ravel()], axis=1)
     chosen: list[np.ndarray] = []
     for _ in range(500 * count):
@@ -107,7 +112,8 @@ def bench_lidar(lidar: str, frames: int, configs: list[DefenceConfig], n_fakes: 
     ground_z = -sim.lidar_model.mount_height
     rng = np.random.default_rng(0)
     rows = {id(cfg): dict(lidar=lidar, rule=cfg.rule, solid=cfg.solid_fraction, points=[], gt=0, gt_refuted=0,
-                          fakes=0, fakes_seen=0, fakes_refuted=0, ms_gt=[], cpu_gt=[], ms_fake=[], cpu_fake=[], ms_index=[], n_gt=[])
+                          jit_refuted=0, fakes=0, fakes_seen=0, fakes_refuted=0, ms_gt=[], cpu_gt=[],
+                          ms_fake=[], cpu_fake=[], ms_index=[], n_gt=[])
             for cfg in configs}
     for frame in simulate_scenario(sim):
         points = frame.receiver.points
@@ -115,6 +121,11 @@ def bench_lidar(lidar: str, frames: int, configs: list[DefenceConfig], n_fakes: 
         gt = gt[np.hypot(gt[:, 0], gt[:, 1]) < max_range][:100]  # at most a detector's 100 boxes
         fakes = fake_boxes(points, frame.gt_in_receiver_frame(), ground_z, n_fakes, rng)
         honest = Detections(gt, np.full(len(gt), 0.9))
+        jitter = gt.copy()
+        jitter[:, :2] += rng.normal(0.0, 0.3, (len(gt), 2))
+        jitter[:, 3:6] *= rng.normal(1.0, 0.05, (len(gt), 3))
+        jitter[:, 6] += rng.normal(0.0, 0.05, len(gt))
+        jittered = Detections(jitter, np.full(len(gt), 0.9))
         spoof = Detections(fakes, np.full(len(fakes), 0.9))
         index = points_by_azimuth(points)
         index_ms = timed(lambda: points_by_azimuth(points), repeats)[0]
@@ -126,6 +137,7 @@ def bench_lidar(lidar: str, frames: int, configs: list[DefenceConfig], n_fakes: 
             _, removed = filter_detections(honest, index, cfg)
             row["gt"] += len(gt)
             row["gt_refuted"] += int(removed.sum())
+            row["jit_refuted"] += int(filter_detections(jittered, index, cfg)[1].sum())
             _, removed = filter_detections(spoof, index, cfg)
             row["fakes"] += len(fakes)
             row["fakes_seen"] += int((rays_through_boxes(index, fakes, cfg)[1] >= cfg.min_rays).sum())
@@ -137,6 +149,21 @@ def bench_lidar(lidar: str, frames: int, configs: list[DefenceConfig], n_fakes: 
             row["ms_fake"].append(wall)
             row["cpu_fake"].append(cpu)
     return list(rows.values())
+
+
+def stress(lidar: str, repeats: int, cfg: DefenceConfig) -> tuple[float, float]:
+    """(median wall, median CPU) ms of filter_detections on 100 random boxes 3-15 m from the receiver."""
+    sim = SimConfig(scenario="intersection", lidar=lidar, n_senders=1, n_frames=1, seed=1, split="test")
+    frame = next(iter(simulate_scenario(sim)))
+    rng = np.random.default_rng(1)
+    r, az = rng.uniform(3.0, 15.0, 100), rng.uniform(-np.pi, np.pi, 100)
+    l, w, h = FAKE_SIZE
+    ground_z = -sim.lidar_model.mount_height
+    boxes = np.stack([r * np.cos(az), r * np.sin(az), np.full(100, ground_z + h / 2), np.full(100, l),
+                      np.full(100, w), np.full(100, h), rng.uniform(-np.pi, np.pi, 100)], axis=1)
+    index = points_by_azimuth(frame.receiver.points)
+    dets = Detections(boxes, np.full(100, 0.9))
+    return timed(lambda: filter_detections(dets, index, cfg), repeats)
 
 
 def main() -> None:
@@ -158,16 +185,21 @@ def main() -> None:
     print(f"filter_detections, one thread, {args.frames} intersection frames per LiDAR; ms = median wall "
           f"(median process CPU) per call, worst frame; index = points_by_azimuth once per frame")
     header = (f"{'lidar':6} {'rule':8} {'solid':>5} {'points':>7} {'index ms':>9} {'GT boxes':>8} {'GT ms':>13} "
-              f"{'GT refuted':>10} {'false rej':>9} {'fake ms':>13} {'fakes: seen, refuted / placed':>29}")
+              f"{'GT refuted':>10} {'false rej':>9} {'jit':>4} {'fake ms':>13} {'fakes: seen, refuted / placed':>29}")
     print(header)
     print("-" * len(header))
     for r in rows:
         gt_ms = f"{max(r['ms_gt']):.2f} ({max(r['cpu_gt']):.2f})"
         fake_ms = f"{max(r['ms_fake']):.2f} ({max(r['cpu_fake']):.2f})"
         share = r["gt_refuted"] / max(r["gt"], 1)
-        print(f"{r['lidar']:6} {r['rule']:8} {r['solid']:5.2f} {int(np.mean(r['points'])):7d} {max(r['ms_index']):9.2f} "
-              f"{r['gt']:8d} {gt_ms:>13} {r['gt_refuted']:10d} {share:9.1%} {fake_ms:>13} "
+        print(f"{r['lidar']:6} {r['rule']:8} {r['solid']:5.2f} {int(np.mean(r['points'])):7d} "
+              f"{max(r['ms_index']):9.2f} "
+              f"{r['gt']:8d} {gt_ms:>13} {r['gt_refuted']:10d} {share:9.1%} {r['jit_refuted']:4d} {fake_ms:>13} "
               f"{r['fakes_seen']:>10d}, {r['fakes_refuted']:>4d} / {r['fakes']:<4d}")
+    for lidar in args.lidars:
+        for cfg in configs[::len(configs) // 2]:
+            wall, cpu = stress(lidar, args.repeats, cfg)
+            print(f"stress {lidar:6} {cfg.rule:8}: 100 boxes within 3-15 m, {wall:.2f} ms ({cpu:.2f} CPU)")
 
 
 if __name__ == "__main__":

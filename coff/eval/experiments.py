@@ -26,8 +26,8 @@ from coff.data.opv2v import read_protocol
 from coff.data.types import CoopFrame, Detections
 from coff.eval import bandwidth, metrics
 from coff.fusion.config import FusionConfig
-from coff.fusion.defence import (DefenceConfig, filter_detections, flag_senders, points_by_azimuth,
-                                 sender_disagrees)
+from coff.fusion.defence import (MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_senders,
+                                 points_by_azimuth, sender_disagrees)
 from coff.fusion.late import late_fusion
 from coff.fusion.warp import coverage_masks
 from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, points_tensors,
@@ -46,7 +46,6 @@ BINS = ("near", "far")
 X_PARAMS = ("t1", "t2", "c1", "c2", "x_max")
 TRAINED = "coff_trained"
 GT_RULES = ("coff", "opencood")
-MAX_DENSE_SHARE = 0.8  # a sender map non-zero in more of its covered cells is no LiDAR scan (dense_share)
 FLAG_SCORE = 0.5  # refuted boxes at least this confident count against a sender (the paper's confidence)
 
 
@@ -432,20 +431,6 @@ def fused_map(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Sequen
         return strategy.fuse_with_info(encoded.maps[0], maps, cells)
 
 
-def dense_share(sender_map: torch.Tensor, mask: torch.Tensor) -> float:
-    """Share of the sender's covered cells where its map is not zero.
-
-    The encoder writes zeros wherever a pillar got no point, so an honest LiDAR map is sparse: 8-32 %
-    of the covered cells on the simulated VLP-16 scenes.  A map changed everywhere (a dense
-    adversarial perturbation) is not.
-    """
-    covered = mask.bool()
-    if not bool(covered.any()):
-        return 0.0
-    occupied = sender_map.detach().abs().amax(dim=0) > 0
-    return float((occupied & covered).sum()) / float(covered.sum())
-
-
 @dataclass
 class MapAttack:
     """PGD by the sender at position ``sender`` of the frame's selected senders (coff.channel.pgd)."""
@@ -548,8 +533,10 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
     encoded = {key: encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg)) if key in needs_maps else None
                for key, det in detectors.items()}
     if defence is not None and defence.enabled and senders:
+        late = encoded[weights.key("late")]
+        late.agents_detected(cfg.cache_score_threshold)  # decoded for late fusion anyway: the senders' boxes
         start = time.perf_counter()
-        kept = agreeing_senders(encoded[weights.key("late")], senders, cfg)
+        kept = agreeing_senders(late, senders, cfg)
         record.gate_ms = 1e3 * (time.perf_counter() - start)
         if len(kept) < len(senders):  # the gate dropped a sender: every method fuses only the others
             record.gated = len(senders) - len(kept)
@@ -558,7 +545,13 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
             encoded = {key: encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg))
                        if key in needs_maps else None for key, det in detectors.items()}
     _arm_attack(encoded, frame, senders, perturbation)
-    receiver_rays = points_by_azimuth(frame.receiver.points) if defence is not None and defence.enabled else None
+    receiver_rays, coverage = None, None
+    if defence is not None and defence.enabled and senders:
+        start = time.perf_counter()  # once per frame: the receiver's rays and the senders' overlaps
+        receiver_rays = points_by_azimuth(frame.receiver.points)
+        transforms = [sender_to_receiver(frame.agents[i].pose, frame.receiver.pose) for i in senders]
+        coverage = list(coverage_masks(transforms, grid))
+        record.gate_ms += 1e3 * (time.perf_counter() - start)
     for e in encoded.values():
         if e is not None:
             e.check_density = receiver_rays is not None
@@ -568,7 +561,7 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
         for name, (dets, infos) in run_variants(detector, encoded[key], frame, senders, todo,
                                                 cfg.cache_score_threshold).items():
             if receiver_rays is not None and senders and name != "ego":
-                dets = _defended(record, name, dets, receiver_rays, frame, senders, grid, defence)
+                dets = _defended(record, name, dets, receiver_rays, coverage, grid, defence)
                 dense = len(encoded[key].dense_senders) if encoded[key] is not None else 0
                 block = record.defence[name]
                 block["dense"], block["gated"] = dense, record.gated
@@ -621,17 +614,16 @@ def _arm_attack(encoded: dict, frame: CoopFrame, senders: Sequence[int], perturb
             e.attack = attack
 
 
-def _defended(record: FrameRecord, name: str, dets: Detections, rays, frame: CoopFrame, senders: Sequence[int],
-              grid: BEVGrid, defence: DefenceConfig) -> Detections:
+def _defended(record: FrameRecord, name: str, dets: Detections, rays, coverage: list, grid: BEVGrid,
+              defence: DefenceConfig) -> Detections:
     """The boxes the receiver's own rays do not refute; what was removed and who is flagged go into the record."""
     start = time.perf_counter()
     kept, removed = filter_detections(dets, rays, defence)
-    transforms = [sender_to_receiver(frame.agents[i].pose, frame.receiver.pose) for i in senders]
     # Only confident refuted boxes judge a sender: low-score clutter in free space is routine.
     confident = removed & (dets.scores >= FLAG_SCORE)
-    flagged = flag_senders(dets.boxes[confident], list(coverage_masks(transforms, grid)), grid, defence)
+    flagged = flag_senders(dets.boxes[confident], coverage, grid, defence)
     record.undefended[name] = dets
-    record.defence[name] = {"removed": int(removed.sum()), "flagged": int(sum(flagged)), "senders": len(senders),
+    record.defence[name] = {"removed": int(removed.sum()), "flagged": int(sum(flagged)), "senders": len(coverage),
                             "ms": 1e3 * (time.perf_counter() - start)}
     return kept
 

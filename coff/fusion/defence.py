@@ -10,22 +10,25 @@ Geometry of one ray: the segment from the origin ``(0, 0, 0)`` to a return ``p``
 and ``t`` the horizontal distance along the ray, the ray's height is ``z(t) = p_z * t / L``.  A box's
 *solid volume* is its footprint times the height band ``[z_lo, z_hi] = [bottom + z_margin,
 min(top - z_margin, bottom + solid_fraction * h)]``: the lower part of a vehicle that no ray can cross
-(``solid_fraction`` = 1 gives the whole box less ``z_margin``; the default 0.45 keeps to a car's body
+(``solid_fraction`` = 1 gives the whole box less ``z_margin``; the default 0.45 keeps to a car's body,
 because rays pass a real car above it -- over the bonnet and boot, beside a narrower cabin, through
-glass -- which on simulated cars refutes 4-17 % of them, see bench/defence.py).  The *inner* volume is
-the solid volume with the footprint shrunk by ``margin_m`` on every side.  Two rules
-(``DefenceConfig.rule``) say which rays contradict a box:
+glass: on simulated cars the whole box height refutes 3-5 % of the real cars with "traverse" and
+15-17 % with "carve", see bench/defence.py).  The *inner* volume is the solid volume with the
+footprint shrunk by ``margin_m`` on every side.  Two rules (``DefenceConfig.rule``) say which rays
+contradict a box:
 
-* ``"carve"`` (default), free-space carving: a ray proves the space before its return free, so it
-  **passes through** the box when its free part ``t in [0, L - margin_m)`` enters the inner volume,
-  and it **reaches** the box when, prolonged ``margin_m`` past its return (``t <= L + margin_m``), it
-  enters the solid volume of the full footprint.  This also counts rays that end on the ground
-  inside a fake box, which the stricter rule misses for near boxes whose rays slope steeply.
-* ``"traverse"``: a ray **passes through** when its 2D segment crosses the shrunk footprint with
-  ``t_in < t_out`` (slab method in the box frame, ``t_in`` clamped to 0), it ends beyond the exit
+* ``"traverse"`` (default): a ray **passes through** when its 2D segment crosses the shrunk footprint
+  with ``t_in < t_out`` (slab method in the box frame, ``t_in`` clamped to 0), it ends beyond the exit
   (``L > t_out + margin_m``) and its heights at ``t_in`` and ``t_out`` (so on the whole chord) lie in
   the band; it **reaches** the box when it passes through or, on the full footprint,
   ``L >= t_in - margin_m`` and its height at ``t_in`` lies in the band.
+* ``"carve"``, free-space carving: a ray proves the space before its return free, so it **passes
+  through** the box when its free part ``t in [0, L - margin_m)`` enters the inner volume, and it
+  **reaches** the box when, prolonged ``margin_m`` past its return (``t <= L + margin_m``), it enters
+  the solid volume of the full footprint.  It also counts rays that end on the ground inside a fake
+  box (near fakes, whose rays slope steeply, are caught more often), but a real car's returns count
+  against its box once the box sits more than ``2 * margin_m`` in front of the car, so imprecise
+  honest boxes are refuted more often (bench/defence.py, column "jit").
 
 In both, the full footprint and the ``margin_m`` tolerance in "reaches" make a return on a real car's
 near face count as reaching it (not passing), so the share ``through / reaching`` of a real car stays
@@ -33,10 +36,12 @@ small, while rays that end on the ground before the box or pass over the band ne
 A box is refuted when at least ``min_rays`` rays pass through it and they are at least
 ``min_fraction`` of the rays that reach it.
 
-Speed: :func:`points_by_azimuth` sorts the points once per frame by (azimuth bin, range) into a
-:class:`RayIndex`; each box then gathers, with one vectorised ``searchsorted``, only the returns in
-its azimuth wedge (wrapping at +-pi) that are at least as far as the box (a return nearer than the
-box can neither pass through nor reach it), and every (box, ray) pair is tested at once in numpy.
+Speed: :func:`points_by_azimuth` sorts the points once per frame by (azimuth bin, elevation) into a
+:class:`RayIndex`; each box then gathers, with vectorised ``searchsorted`` calls, only the returns in
+its azimuth wedge (wrapping at +-pi) whose elevation ``atan2(p_z, L)`` lets the ray's height be in the
+band somewhere over the footprint (``z_lo / t <= p_z / L <= z_hi / t`` for some ``t`` between the
+footprint's nearest and farthest distance; no other ray can pass through or reach the box), and
+every (box, ray) pair is tested at once in numpy.
 """
 from __future__ import annotations
 
@@ -44,15 +49,15 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from coff.data.types import Detections
 from coff.geometry.boxes import check_boxes
 from coff.geometry.grid import BEVGrid
 
-RULES = ("carve", "traverse")
+RULES = ("traverse", "carve")
 N_BINS = 1024  # azimuth bins of a RayIndex (0.35 deg each)
-_RANGE_QUANT = 256.0  # range steps per metre in the sort key (~4 mm)
-_RANGE_BITS = 17  # 2**17 / 256 = 512 m, ranges beyond are clipped in the key only
+_ELEV_BITS = 17  # elevation steps in the sort key: pi / 2**17 = 2.4e-5 rad
 _R_MIN = 1e-6  # returns closer than this to the z axis (in xy) cannot cross a footprint: dropped
 _ANGLE_PAD = 1e-5  # radians added on both sides of a box's wedge against rounding
 
@@ -72,7 +77,7 @@ class DefenceConfig:
     # heights in [bottom + z_margin, min(top - z_margin, bottom + solid_fraction * h)] count; 1.0 is
     # the whole box (module docstring).
     solid_fraction: float = 0.45
-    rule: str = "carve"  # "carve" (free space before each return) or "traverse" (in, out and beyond)
+    rule: str = "traverse"  # "traverse" (in, out and beyond) or "carve" (free space before each return)
 
     def __post_init__(self):
         if self.rule not in RULES:
@@ -100,7 +105,7 @@ def _is_real(value) -> bool:
 
 @dataclass(frozen=True, eq=False)
 class RayIndex:
-    """A frame's returns sorted by (azimuth bin, xy range); build it once with :func:`points_by_azimuth`.
+    """A frame's returns sorted by (azimuth bin, elevation); build it once with :func:`points_by_azimuth`.
 
     ``xyzr`` holds x, y, z and the xy range ``L`` of every kept return as rows (4, N) float32;
     ``order`` maps them back to the input rows.  Returns with a non-finite coordinate or ``L`` < 1e-6 m
@@ -108,8 +113,7 @@ class RayIndex:
     """
 
     xyzr: np.ndarray  # (4, N) float32
-    key: np.ndarray  # (N,) int32 ascending: bin << _RANGE_BITS | floor(L * _RANGE_QUANT)
-    bin_start: np.ndarray  # (n_bins + 1,) int64 first index of every bin
+    key: np.ndarray  # (N,) int32 ascending: bin << _ELEV_BITS | elevation code
     order: np.ndarray  # (N,) int64 rows of the input points
     n_bins: int
 
@@ -123,12 +127,16 @@ def _azimuth_bin(angle: np.ndarray, n_bins: int) -> np.ndarray:
 
 
 def points_by_azimuth(points: np.ndarray, n_bins: int = N_BINS) -> RayIndex:
-    """Sort a frame's (P, >=3) points by azimuth (and range within a bin) for the ray tests."""
+    """Sort a frame's (P, >=3) points by azimuth bin, then elevation, for the ray tests (once per frame).
+
+    ``n_bins`` azimuth bins (default 1024) trade the number of searches against the returns gathered
+    outside a box's wedge; the counts do not depend on it.
+    """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise ValueError(f"points must have shape (P, >=3), got {points.shape}")
-    if not 1 <= int(n_bins) < 1 << (31 - _RANGE_BITS):
-        raise ValueError(f"n_bins must lie in [1, {(1 << (31 - _RANGE_BITS)) - 1}], got {n_bins}")
+    if not 1 <= int(n_bins) < 1 << (31 - _ELEV_BITS):
+        raise ValueError(f"n_bins must lie in [1, {(1 << (31 - _ELEV_BITS)) - 1}], got {n_bins}")
     n_bins = int(n_bins)
     x, y, z = (points[:, k].astype(np.float32, copy=False) for k in range(3))
     rng = np.hypot(x, y)
@@ -140,29 +148,34 @@ def points_by_azimuth(points: np.ndarray, n_bins: int = N_BINS) -> RayIndex:
         x, y, z, rng = x[keep], y[keep], z[keep], rng[keep]
     az_bin = _azimuth_bin(np.arctan2(y, x).astype(np.float64), n_bins)
     np.clip(az_bin, 0, n_bins - 1, out=az_bin)
-    key = (az_bin.astype(np.int32) << _RANGE_BITS) | _range_code(rng)
+    key = (az_bin.astype(np.int32) << _ELEV_BITS) | _elevation_code(np.arctan2(z, rng))
     sort = np.argsort(key)
     key = key[sort]
     xyzr = np.empty((4, len(sort)), dtype=np.float32)
     for row, values in enumerate((x, y, z, rng)):
         np.take(values, sort, out=xyzr[row])
-    bin_start = np.searchsorted(key, (np.arange(n_bins + 1, dtype=np.int32) << _RANGE_BITS))
     order = sort if keep is None else keep[sort]
-    return RayIndex(xyzr=xyzr, key=key, bin_start=bin_start, order=order, n_bins=n_bins)
+    return RayIndex(xyzr=xyzr, key=key, order=order, n_bins=n_bins)
 
 
-def _range_code(rng: np.ndarray) -> np.ndarray:
-    """floor(L * quant) clipped to the key's range bits, int32 (monotone in L, so a search stays a superset)."""
-    code = np.floor(np.asarray(rng, dtype=np.float32) * np.float32(_RANGE_QUANT))
-    return np.clip(code, 0, (1 << _RANGE_BITS) - 1).astype(np.int32)
+def _elevation_code(elevation: np.ndarray) -> np.ndarray:
+    """int32 code of elevations in [-pi/2, pi/2] (monotone, so a search on codes stays a superset)."""
+    code = np.floor((np.asarray(elevation, dtype=np.float64) + math.pi / 2) * ((1 << _ELEV_BITS) / math.pi))
+    return np.clip(code, 0, (1 << _ELEV_BITS) - 1).astype(np.int32)
+
+
+def _boxes(boxes) -> np.ndarray:
+    """(M, 7) float64 boxes; an empty input of any shape is (0, 7)."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    return check_boxes(boxes.reshape(0, 7) if boxes.size == 0 else boxes)
 
 
 def _as_index(points) -> RayIndex:
     return points if isinstance(points, RayIndex) else points_by_azimuth(points)
 
 
-def _box_params(boxes: np.ndarray, cfg: DefenceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-box slab bounds (12, M) float32, the wedge (lo, hi) angles and the least range of a hit.
+def _box_params(boxes: np.ndarray, cfg: DefenceConfig) -> tuple[np.ndarray, ...]:
+    """Per-box slab bounds (12, M) float32, the azimuth wedge (lo, hi) and elevation span (e_lo, e_hi).
 
     Rows of the bounds: cos, sin, the shrunk footprint's x lo/hi and y lo/hi relative to the origin
     in the box frame, the full footprint's, and z_lo, z_hi.
@@ -181,7 +194,16 @@ def _box_params(boxes: np.ndarray, cfg: DefenceConfig) -> tuple[np.ndarray, np.n
     # Least xy distance from the origin to the full footprint; a return nearer than it less the
     # reach tolerance can neither reach nor pass through the box.
     dist = np.hypot(np.maximum(np.abs(ox) - a_full, 0.0), np.maximum(np.abs(oy) - b_full, 0.0))
-    r_min = np.maximum(dist - cfg.margin_m, 0.0) * 0.999 - 1e-3  # float32 slack: a superset only
+    far = np.hypot(np.abs(ox) + a_full, np.abs(oy) + b_full)  # the farthest footprint point
+    # A ray's height p_z / L * t must lie in [z_lo, z_hi] at some t in [dist, far]: z / t is monotone
+    # in z and in t, so the slopes p_z / L that allow it span the four corners' values.
+    z_lo, z_hi = params[10].astype(np.float64), params[11].astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slopes = np.stack([z_lo / dist, z_lo / far, z_hi / dist, z_hi / far])
+    e_lo = np.arctan(slopes.min(axis=0)) - _ANGLE_PAD
+    e_hi = np.arctan(slopes.max(axis=0)) + _ANGLE_PAD
+    e_lo = np.where(np.isnan(e_lo) | (dist < 1e-6), -math.pi / 2, e_lo)
+    e_hi = np.where(np.isnan(e_hi) | (dist < 1e-6), math.pi / 2, e_hi)
     # The footprint's angular wedge, measured from the centre's azimuth (less than pi wide when the
     # origin lies outside the footprint).
     centre_az = np.arctan2(cy, cx)
@@ -195,12 +217,12 @@ def _box_params(boxes: np.ndarray, cfg: DefenceConfig) -> tuple[np.ndarray, np.n
     around = (dist < 1e-6) | (hi - lo >= math.pi - 1e-6)  # origin in (or on) the footprint: every bin
     lo = np.where(around, -math.pi, lo)
     hi = np.where(around, math.pi, hi)
-    return params, lo, hi, r_min
+    return params, lo, hi, e_lo, e_hi
 
 
-def _candidate_pairs(index: RayIndex, lo: np.ndarray, hi: np.ndarray, r_min: np.ndarray
+def _candidate_pairs(index: RayIndex, lo: np.ndarray, hi: np.ndarray, e_lo: np.ndarray, e_hi: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
-    """(K,) return indices and (K,) box indices of the returns in each box's wedge at >= r_min."""
+    """(K,) return indices and (K,) box indices of the returns in each box's wedge and elevation span."""
     n = index.n_bins
     b_lo = _azimuth_bin(lo, n)
     b_hi = _azimuth_bin(hi, n)
@@ -208,9 +230,9 @@ def _candidate_pairs(index: RayIndex, lo: np.ndarray, hi: np.ndarray, r_min: np.
     pair_box = np.repeat(np.arange(len(lo)), nb)
     first = np.cumsum(nb) - nb
     pair_bin = (np.repeat(b_lo - first, nb) + np.arange(len(pair_box))) % n
-    code = _range_code(np.maximum(r_min, 0.0))
-    start = np.searchsorted(index.key, ((pair_bin << _RANGE_BITS) | code[pair_box]).astype(np.int32))
-    stop = index.bin_start[pair_bin + 1]
+    key_bin = pair_bin << _ELEV_BITS
+    start = np.searchsorted(index.key, (key_bin | _elevation_code(e_lo)[pair_box]).astype(np.int32), "left")
+    stop = np.searchsorted(index.key, (key_bin | _elevation_code(e_hi)[pair_box]).astype(np.int32), "right")
     count = np.maximum(stop - start, 0)
     total = int(count.sum())
     offsets = np.cumsum(count) - count
@@ -218,9 +240,9 @@ def _candidate_pairs(index: RayIndex, lo: np.ndarray, hi: np.ndarray, r_min: np.
     return ray, np.repeat(pair_box, count)
 
 
-def _pair_tests(rays: np.ndarray, params: np.ndarray, margin: float, traverse: bool
+def _pair_tests(rays: np.ndarray, params, margin: float, traverse: bool
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(K,) through and reach flags of the (return, box) pairs; rays (4, K) x, y, z, L, params (12, K)."""
+    """(K,) through and reach flags of the (return, box) pairs; rays (4, K) x, y, z, L, params 12 rows (K,)."""
     px, py, pz, L = rays
     one, margin = np.float32(1.0), np.float32(margin)
     c, s, sx0, sx1, sy0, sy1, fx0, fx1, fy0, fy1, z_lo, z_hi = params
@@ -265,23 +287,31 @@ def rays_through_boxes(points, boxes: np.ndarray, cfg: DefenceConfig) -> tuple[n
 
     ``points`` is the receiver's (P, >=3) point cloud in its sensor frame or a :class:`RayIndex` of it.
     """
-    boxes = check_boxes(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))
+    boxes = _boxes(boxes)
     M = len(boxes)
     index = _as_index(points)
+    finite = np.isfinite(boxes).all(axis=1)
+    if not finite.all():  # a box with a NaN or infinite field is not checked: no ray passes or reaches it
+        through, reach = np.zeros(M, dtype=np.int64), np.zeros(M, dtype=np.int64)
+        through[finite], reach[finite] = rays_through_boxes(index, boxes[finite], cfg)
+        return through, reach
     if M == 0 or len(index) == 0:
         return np.zeros(M, dtype=np.int64), np.zeros(M, dtype=np.int64)
-    params, lo, hi, r_min = _box_params(boxes, cfg)
-    ray, box = _candidate_pairs(index, lo, hi, r_min)
+    params, lo, hi, e_lo, e_hi = _box_params(boxes, cfg)
+    ray, box = _candidate_pairs(index, lo, hi, e_lo, e_hi)
     if len(ray) == 0:
         return np.zeros(M, dtype=np.int64), np.zeros(M, dtype=np.int64)
-    through, reach = _pair_tests(np.take(index.xyzr, ray, axis=1), np.take(params, box, axis=1),
-                                 cfg.margin_m, cfg.rule == "traverse")
+    # Pairs come grouped by box in box order, so each box's values are repeated rather than gathered.
+    per_box = np.bincount(box, minlength=M)
+    pair_params = [np.repeat(row, per_box) for row in params]
+    through, reach = _pair_tests(np.take(index.xyzr, ray, axis=1), pair_params, cfg.margin_m,
+                                 cfg.rule == "traverse")
     return (np.bincount(box[through], minlength=M).astype(np.int64),
             np.bincount(box[reach], minlength=M).astype(np.int64))
 
 
 def free_space_refuted(points, boxes: np.ndarray, cfg: DefenceConfig) -> np.ndarray:
-    """(M,) bool: at least ``min_rays`` rays pass through the box and they are >= ``min_fraction`` of those reaching it."""
+    """(M,) bool: >= ``min_rays`` rays pass through the box and they are >= ``min_fraction`` of those reaching it."""
     through, reach = rays_through_boxes(points, boxes, cfg)
     share = np.divide(through, reach, out=np.zeros(len(through)), where=reach > 0)
     return (through >= cfg.min_rays) & (share >= cfg.min_fraction)
@@ -312,7 +342,7 @@ def flag_senders(removed_boxes: np.ndarray, coverage: list[np.ndarray], grid: BE
     refuted box counts for every sender whose mask holds the cell of its centre; a centre outside the
     grid counts for none.  With ``cfg.enabled`` False no sender is flagged.
     """
-    removed_boxes = check_boxes(np.asarray(removed_boxes, dtype=np.float64).reshape(-1, 7))
+    removed_boxes = _boxes(removed_boxes)
     H, W = grid.map_shape
     masks = [np.asarray(m, dtype=bool) for m in coverage]
     for k, mask in enumerate(masks):
@@ -329,7 +359,7 @@ def flag_senders(removed_boxes: np.ndarray, coverage: list[np.ndarray], grid: BE
 # ----------------------------------------------------------------------------------- agreement gate
 
 AGREE_SCORE = 0.5  # boxes this confident take part in the comparison
-AGREE_PAIR_M = 3.0  # a receiver box and a sender box closer than this are the same car
+AGREE_PAIR_M = 2.0  # a receiver box and a sender box closer than this are the same car (parked cars stand ~2.5 m apart)
 AGREE_MIN_PAIRS = 3  # fewer shared cars: no evidence either way, the sender is kept
 AGREE_MAX_OFFSET_M = 0.6  # median distance of the shared cars above which the sender is misaligned
 
@@ -353,3 +383,22 @@ def sender_disagrees(receiver_boxes: np.ndarray, receiver_scores: np.ndarray, se
         return False, len(shared), 0.0
     offset = float(np.median(shared))
     return offset > AGREE_MAX_OFFSET_M, len(shared), offset
+
+
+# ----------------------------------------------------------------------------------- map check
+
+MAX_DENSE_SHARE = 0.8  # a sender map non-zero in more of its covered cells is no LiDAR scan
+
+
+def dense_share(sender_map: torch.Tensor, mask: torch.Tensor) -> float:
+    """Share of the sender's covered cells where its map is not zero.
+
+    The encoder writes zeros wherever a pillar got no point, so an honest LiDAR map is sparse: 8-32 %
+    of the covered cells on the simulated VLP-16 scenes.  A map changed everywhere (a dense
+    adversarial perturbation) is not.
+    """
+    covered = mask.bool()
+    if not bool(covered.any()):
+        return 0.0
+    occupied = sender_map.detach().abs().amax(dim=0) > 0
+    return float((occupied & covered).sum()) / float(covered.sum())

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from coff.fusion.defence import DefenceConfig
 from coff.v2v.message import COMPRESSIONS, DEFAULT_COMPRESSION, DEFAULT_ENCODING, ENCODINGS
 from coff.v2v.transport import DEFAULT_ENDPOINT, DEFAULT_KEY_TEMPLATE
 
@@ -44,6 +45,8 @@ def add_commands(subparsers) -> None:
                           help="max |feature| accepted (default: 4 x p99.99 of the own non-zero features)")
     receiver.add_argument("--score-threshold", type=float, default=0.1)
     receiver.add_argument("--overwrite", action="store_true", help="replace an earlier run's stats and predictions in --out")
+    receiver.add_argument("--defence", choices=("on", "off"), default="on",
+                          help="drop senders whose map is no LiDAR scan and boxes the receiver's rays see through")
     receiver.add_argument("--wait-senders", type=int, default=0,
                           help="lock-step start: wait until this many senders are alive")
     receiver.set_defaults(func=_receiver)
@@ -102,6 +105,7 @@ def _receiver(args) -> int:
         fusion=args.fusion, budget_ms=args.budget_ms, listen=args.listen, connect=args.connect,
         frames=args.frames, clock=args.clock, weights=args.weights, device=args.device,
         score_threshold=args.score_threshold, key_template=args.key_expr, wait_senders=args.wait_senders,
-        checks=checks, allow_remote=args.allow_remote, overwrite=args.overwrite))
+        checks=checks, allow_remote=args.allow_remote, overwrite=args.overwrite,
+        defence=DefenceConfig(enabled=args.defence == "on")))
     print(f"receiver processed {n} frames; stats in {args.out}/stats.jsonl")
     return 0

@@ -24,7 +24,9 @@ from coff.data.errors import DataError
 from coff.data.opv2v import OPV2VDataset
 from coff.data.types import AgentObservation
 from coff.fusion.config import FusionConfig
-from coff.fusion.pipeline import fuse_maps
+from coff.fusion.defence import MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_senders
+from coff.fusion.pipeline import fuse_maps, receiver_grid_views
+from coff.fusion.warp import coverage_masks
 from coff.geometry.transforms import matrix_to_pose, pose_to_matrix, sender_to_receiver
 from coff.model.detector import load_detector
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
@@ -236,6 +238,7 @@ class ReceiverConfig:
     fusion_cfg: FusionConfig = field(default_factory=FusionConfig)
     allow_remote: bool = False
     overwrite: bool = False  # replace the stats and predictions of an earlier run in ``out``
+    defence: DefenceConfig = field(default_factory=DefenceConfig)  # plausibility of what signed senders say
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
@@ -379,6 +382,18 @@ def _wait_for_senders(transport: Transport, own_key: str, count: int, timeout_s:
             log.warning("only %d of %d senders seen after %.0f s", len(transport.seen - {own_key}), count, timeout_s)
 
 
+FLAG_SCORE = 0.5  # refuted boxes this confident count against a sender (as in evaluation)
+
+
+def _plausible_maps(cfg: ReceiverConfig, detector, accepted: list, maps: list, transforms: list,
+                    implausible: Counter) -> tuple[list, list, list]:
+    """Drop the senders whose map, in the receiver grid, is too dense to be a LiDAR scan (counted)."""
+    warped, masks = receiver_grid_views(torch.stack(maps), transforms, detector.cfg.grid, cfg.fusion_cfg)
+    keep = [k for k in range(len(maps)) if dense_share(warped[k], masks[k]) <= MAX_DENSE_SHARE]
+    implausible["implausible_dense"] += len(maps) - len(keep)
+    return [accepted[k] for k in keep], [maps[k] for k in keep], [transforms[k] for k in keep]
+
+
 def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker: MessageChecker,
                    inbox: FrameInbox, index: int, stamp: str, own_map) -> dict:
     """One frame: own map, collect + check sender maps, fuse, detect; returns its stats line."""
@@ -414,6 +429,9 @@ def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker
     t2 = time.perf_counter()
     sender_maps = [torch.from_numpy(a.features).to(own_map.device) for a in accepted]
     T_s2r = [sender_to_receiver(pose_to_matrix(a.header.pose), receiver.pose) for a in accepted]
+    implausible = Counter()
+    if cfg.defence.enabled and accepted and cfg.fusion != "ego":
+        accepted, sender_maps, T_s2r = _plausible_maps(cfg, detector, accepted, sender_maps, T_s2r, implausible)
     method = cfg.fusion if accepted else "ego"
     with torch.no_grad():
         fused, _ = fuse_maps(own_map, sender_maps, T_s2r, detector.cfg.grid, method, cfg.fusion_cfg)  # (C, H, W)
@@ -422,6 +440,16 @@ def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker
         detections = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
                                      nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes)[0]
         head_s = time.perf_counter() - t3
+    defence = {}
+    if cfg.defence.enabled and method != "ego":
+        t4 = time.perf_counter()
+        raw = detections
+        detections, removed = filter_detections(raw, receiver.points, cfg.defence)
+        confident = removed & (raw.scores >= FLAG_SCORE)
+        flagged = flag_senders(raw.boxes[confident], list(coverage_masks(T_s2r, detector.cfg.grid)),
+                               detector.cfg.grid, cfg.defence)
+        implausible["implausible_boxes"] += sum(flagged)
+        defence = {"removed_boxes": int(removed.sum()), "ms": _ms(time.perf_counter() - t4)}
     prediction = {"scenario": cfg.scenario, "timestamp": stamp, "receiver": cfg.cav, "fusion": method,
                   "senders": [a.header.sender for a in accepted], **detections.to_json()}
     (Path(cfg.out) / "predictions" / f"{stamp}.json").write_text(json.dumps(prediction))
@@ -431,7 +459,8 @@ def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker
     return {
         "frame": stamp, "index": index, "fusion": method, "senders_used": [int(s) for s in used],
         "bytes": bytes_rx, "missing": [_sender_id(k) for k in missing], "late_total": inbox.late,
-        "rejections": dict(Counter(checker.rejections) - rejected_before), "boxes": len(detections),
+        "rejections": dict(Counter(checker.rejections) - rejected_before + implausible), "boxes": len(detections),
+        "defence": defence,
         "latency_ms": {"encode": _ms(encode_s), "sender_encode": sender_encode_ms, "transport": transport_ms,
                        "decode_verify": verify_ms, "warp_fuse": _ms(fuse_s), "head": _ms(head_s),
                        "wait": _ms(wait_s),

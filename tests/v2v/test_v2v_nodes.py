@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from coff.fusion.defence import DefenceConfig, filter_detections
 from coff.cli import main as coff_main
 from coff.data.opv2v import OPV2VDataset
 from coff.fusion.config import FusionConfig
@@ -64,14 +65,15 @@ def _finish(procs, timeout=240):
             pytest.fail("a node did not finish in time")
 
 
-def _offline(world, stamp: str, senders: list[int]):
+def _offline(world, stamp: str, senders: list[int], defence: bool = False):
     frame = world["dataset"].frame(world["scenario"], stamp)
     by_id = {a.cav_id: a for a in frame.agents}
     frame.agents = [by_id[world["cavs"][0]]] + [by_id[s] for s in senders]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         detector = load_detector("maxout_features")
-    return detect_frame(detector, frame, "coff", FusionConfig(), score_threshold=SCORE_THRESHOLD)
+    dets = detect_frame(detector, frame, "coff", FusionConfig(), score_threshold=SCORE_THRESHOLD)
+    return filter_detections(dets, frame.agents[0].points, DefenceConfig())[0] if defence else dets
 
 
 def _sorted(boxes, scores):
@@ -82,9 +84,10 @@ def _sorted(boxes, scores):
 def test_two_senders_lossless_match_offline(world):
     out, port = world["base"] / "lossless", _free_port()
     receiver_id, senders = world["cavs"][0], world["cavs"][1:3]
+    # the defence off: this compares the wire with offline fusion, box for box
     recv = _node(world, "receiver", receiver_id, port, "--out", str(out), "--frames", "2", "--fusion", "coff",
                  "--budget-ms", "60000", "--wait-senders", "2", "--score-threshold", str(SCORE_THRESHOLD),
-                 log=world["base"] / "recv_lossless.log")
+                 "--defence", "off", log=world["base"] / "recv_lossless.log")
     sends = [_node(world, "sender", s, port, "--frames", "2", "--encoding", "dense32", "--compression", "zstd",
                    log=world["base"] / f"send_{s}.log") for s in senders]
     _finish([recv] + sends)
@@ -126,12 +129,13 @@ def test_killed_sender_receiver_goes_on_lossy_within_tolerance(world):
     assert len(stats) == 3 and all((out / "predictions" / f"{s['frame']}.json").is_file() for s in stats)
     assert [s["senders_used"] for s in stats] == [[steady, doomed], [steady], [steady]]
     assert [s["missing"] for s in stats] == [[], [str(doomed)], [str(doomed)]]  # dead: missing from then on
-    assert all(s["rejections"] == {} for s in stats)
+    # the defence is on: no message is rejected; boxes the receiver's rays see through may be removed
+    assert all(set(s["rejections"]) <= {"implausible_boxes"} and s["defence"]["removed_boxes"] >= 0 for s in stats)
     assert "went away" in recv_log.read_text()
     # lossy sparse16 vs offline fp32 on the frames fused with the steady sender alone
     for s in stats[1:]:
         pred = json.loads((out / "predictions" / f"{s['frame']}.json").read_text())
-        ref = _offline(world, s["frame"], [steady])
+        ref = _offline(world, s["frame"], [steady], defence=True)
         got = np.array(pred["boxes"]).reshape(-1, 7)
         top = np.argsort(-ref.scores)[:20]  # the strongest boxes; the weakest can swap at max_boxes
         dist = np.linalg.norm(got[None, :, :2] - ref.boxes[top, None, :2], axis=-1)
