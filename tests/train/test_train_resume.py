@@ -2,7 +2,6 @@
 import dataclasses
 import json
 
-import pytest
 import torch
 
 from coff.model.config import TrainConfig
@@ -10,14 +9,6 @@ from coff.model.detector import load_detector
 from coff.train import checkpoint as ckpt
 from coff.train.loop import train
 from coff.train.synthetic import synthetic_frames, tiny_model_config
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # oversubscribed shared CPU: avoid OpenMP spin waits
-    yield
-    torch.set_num_threads(before)
 
 
 FRAMES = synthetic_frames(6, seed=7, points_per_box=150, ground_points=1500)

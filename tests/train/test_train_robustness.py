@@ -18,14 +18,6 @@ from coff.train.loop import TrainingInterrupted, train
 from coff.train.synthetic import synthetic_frames, tiny_model_config
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # oversubscribed shared CPU: avoid OpenMP spin waits
-    yield
-    torch.set_num_threads(before)
-
-
 FRAMES = synthetic_frames(6, seed=7, points_per_box=150, ground_points=1500)
 # 3 steps per epoch: an interrupt at step 4 resumes inside the second epoch
 CFG = TrainConfig(batch_size=2, steps=6, lr=2e-3, ckpt_every=100, ckpt_minutes=0, log_every=1, val_every=0, seed=3)
