@@ -2,7 +2,9 @@
 
 The same ground truth (:func:`coff.eval.experiments.counted_gt`, with ``--gt-rule`` and the camera
 filter), the same matching and AP, the same bootstrap intervals: for the same weights and frames,
-AP from the files equals AP computed in memory (tests/eval/test_predictions.py holds it to 1e-9).
+AP from the files equals AP that ``coff eval --defence off`` computes in memory (``coff detect``
+writes the fusion's boxes without the receiver's defence; tests/eval/test_cli_formats.py holds it
+to 1e-9).
 The files carry full-precision scores and the grid the detector used; a receiver or a grid that
 differs from the one evaluated is an error, not a silent mismatch.
 """

@@ -9,7 +9,8 @@ import pytest
 from coff.cli import main
 
 SPLIT = {"opv2v": "test", "v2xset": "test", "v2v4real": "test", "kitti": "training"}
-EVAL_FLAGS = ["--no-studies", "--bootstrap", "0", "--device", "cpu"]
+# coff detect writes what fusion gives, without the receiver's defence: compare with coff eval --defence off
+EVAL_FLAGS = ["--no-studies", "--bootstrap", "0", "--device", "cpu", "--defence", "off"]
 
 
 def _run(argv: list[str]) -> None:
@@ -51,7 +52,7 @@ def test_eval_of_detect_output_equals_eval_direct(method, format_roots, direct_e
     _run(["detect", "--data", str(root), "--split", "test", "--method", method, "--out", str(tmp_path / "p"),
           "--device", "cpu"])
     _run(["eval", "--data", str(root), "--split", "test", "--predictions", str(tmp_path / "p"),
-          "--out", str(tmp_path / "r"), "--bootstrap", "0"])
+          "--out", str(tmp_path / "r"), "--bootstrap", "0"])  # scores the files as they are
     scored = json.loads((tmp_path / "r" / "predictions_metrics.json").read_text())["methods"][method]
     direct = direct_eval["opv2v"]["methods"][method]
     for scenario, bins in direct.items():
