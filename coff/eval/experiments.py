@@ -29,9 +29,9 @@ from coff.fusion.config import FusionConfig
 from coff.fusion.defence import (MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_senders,
                                  points_by_azimuth, sender_disagrees)
 from coff.fusion.late import late_fusion
-from coff.fusion.warp import coverage_masks
 from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, points_tensors,
                                   receiver_grid_views, select_senders, sender_clouds)
+from coff.fusion.warp import coverage_masks
 from coff.geometry.boxes import box_corners, points_in_boxes, transform_boxes
 from coff.geometry.camera import boxes_in_fov, dontcare_ignored
 from coff.geometry.conventions import NEAR_FAR_SPLIT_M
