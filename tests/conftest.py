@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 from formats import as_roadside_unit, simulated_frames, write_kitti, write_v2v4real
 from coff.data.opv2v import write_frame
@@ -20,3 +21,12 @@ def format_roots(tmp_path_factory) -> dict[str, Path]:
         write_v2v4real(roots["v2v4real"], "test", frame)
         write_kitti(roots["kitti"], frame, f"{k:06d}")
     return roots
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread: the shared 2-core CPU is oversubscribed during tests, and OpenMP spin waits cost more."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -84,6 +84,11 @@ class Perturbation:
         """How many earlier frames a frame needs for this setting to be fully applied."""
         return max(self.delay_frames, self.replay_frames if self.attack == "replay" else 0)
 
+    def targets(self) -> dict:
+        """What the attack aimed at, per frame: the spoofed and the erased boxes (receiver frame)."""
+        return {"fake_boxes": {k: np.asarray(v).tolist() for k, v in self.fake_boxes.items()},
+                "erased_boxes": {k: np.asarray(v).tolist() for k, v in self.erased.items()}}
+
     def is_clean(self) -> bool:
         return self == Perturbation(seed=self.seed)
 

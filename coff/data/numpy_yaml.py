@@ -70,7 +70,10 @@ def _construct_python_tuple(loader, node):
     return tuple(loader.construct_sequence(node, deep=True))
 
 
-class _DatasetLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class _DatasetLoader(_SAFE_LOADER):
     """Safe loader plus the numpy tags; numpy values are built before the safe construction.
 
     Building them first, while walking the node graph with the key path, is what lets every
@@ -329,7 +332,7 @@ def load_yaml_text(text: str | bytes, source: str | Path) -> Any:
 
 def _load_untagged(raw: bytes, source: str | Path) -> Any:
     try:
-        return yaml.load(raw, Loader=_DatasetLoader.__mro__[1])
+        return yaml.load(raw, Loader=_SAFE_LOADER)
     except yaml.YAMLError as err:
         raise DataError(source, None, f"invalid yaml: {err}") from err
     except (ValueError, TypeError, AttributeError) as err:  # e.g. an implicit timestamp that is no date

@@ -52,7 +52,7 @@ def write_protocol(root: Path, split: str, scenario: str, settings: dict) -> Non
 def read_protocol(root: Path, split: str, scenario: str) -> dict:
     """Read a scenario's ``data_protocol.yaml`` ({} when the file is absent)."""
     path = Path(root) / split / scenario / PROTOCOL_FILE
-    return _load_yaml(path) if path.exists() else {}
+    return load_yaml_file(path) if path.exists() else {}
 
 
 def write_frame(root: Path, split: str, frame: CoopFrame) -> None:
@@ -122,7 +122,7 @@ def read_agent(pcd_path: Path, yaml_path: Path, flavour: str = "auto") -> tuple[
     absent or -1.  ``flavour`` says in which frame ``vehicles`` is (:func:`vehicles_in_lidar_frame`).
     """
     pcd_path, yaml_path = Path(pcd_path), Path(yaml_path)
-    params = _load_yaml(yaml_path)
+    params = load_yaml_file(yaml_path)
     if not isinstance(params, dict):
         raise DataError(yaml_path, None, "top level must be a mapping")
     cav_id = _cav_id_of(yaml_path)
@@ -150,10 +150,6 @@ def vehicles_in_lidar_frame(params: dict, flavour: str) -> bool:
     if flavour != "auto":
         return flavour == "v2v4real"
     return np.shape(params.get("lidar_pose")) in ((4, 4), (16,))
-
-
-def _load_yaml(path: Path) -> Any:
-    return load_yaml_file(path)
 
 
 def _cav_id_of(yaml_path: Path) -> int:
@@ -256,7 +252,7 @@ def merge_ground_truth(agents_vehicles: dict[int, dict], order: Sequence[int]) -
 
 def read_ground_truth_file(path: Path, agents: Sequence[int]) -> GroundTruth:
     """A ``coff_gt_<timestamp>.yaml`` -> the full GT, with the visibility of ``agents``."""
-    doc = _load_yaml(path)
+    doc = load_yaml_file(path)
     if not isinstance(doc, dict):
         raise DataError(path, None, "top level must be a mapping")
     merged = merge_ground_truth({0: _vehicles_field(path, doc, None)}, [0])

@@ -6,8 +6,7 @@ import time
 from pathlib import Path
 
 from coff.data.datasets import add_dataset_arguments
-
-GT_RULES = ("coff", "opencood")  # coff.eval.experiments.GT_RULES (not imported: keeps `coff --help` fast)
+from coff.eval.experiments import GT_RULES
 
 
 def add_commands(subparsers) -> None:
@@ -247,7 +246,7 @@ def cmd_robustness(args) -> int:
     from coff.eval.experiments import make_demo_data
     from coff.eval.protocols import load_weight_set
     from coff.eval.report import resolve_device
-    from coff.eval.robustness import erase_success, mixed_sensor_rows, run_sweeps, write_robustness_report
+    from coff.eval.robustness import mixed_sensor_rows, run_sweeps, write_robustness_report
 
     start = time.perf_counter()
     if args.frames < 4:
@@ -266,8 +265,6 @@ def cmd_robustness(args) -> int:
     dataset = open_dataset(data, args.split, format=args.format, ego=args.ego)
     results = run_sweeps(dataset, weight_set, args.out, cfg, fusion_cfg, context, seed=args.seed,
                          max_frames=args.max_frames)
-    results["erase_success"] = erase_success(results, dataset, weight_set, cfg, fusion_cfg, context,
-                                             results["frames"], progress=True)
     if args.data is None and not args.no_mixed_sensors:
         results["sweeps"]["mixed_sensors"] = mixed_sensor_rows(args.out / "mixed", args.sim_seed, args.scenarios_per_row,
                                                                args.frames, weight_set, cfg, fusion_cfg, context)

@@ -26,7 +26,7 @@ from coff.data.opv2v import read_protocol
 from coff.data.types import CoopFrame, Detections
 from coff.eval import bandwidth, metrics
 from coff.fusion.config import FusionConfig
-from coff.fusion.defence import (MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_senders,
+from coff.fusion.defence import (MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_refuted,
                                  points_by_azimuth, sender_disagrees)
 from coff.fusion.late import late_fusion
 from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, points_tensors,
@@ -46,7 +46,6 @@ BINS = ("near", "far")
 X_PARAMS = ("t1", "t2", "c1", "c2", "x_max")
 TRAINED = "coff_trained"
 GT_RULES = ("coff", "opencood")
-FLAG_SCORE = 0.5  # refuted boxes at least this confident count against a sender (the paper's confidence)
 
 
 @dataclass
@@ -530,20 +529,17 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
     record.gt_receiver_points = receiver_points(frame, grid, cfg)
     # A detector that runs only early fusion never needs the agents' own maps.
     needs_maps = {v.weights for v in variants if v.method != "early"}
-    encoded = {key: encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg)) if key in needs_maps else None
-               for key, det in detectors.items()}
+    late_key = weights.key("late")
+    late = encode_frame(detectors[late_key], frame, senders, weights.fusion_for(late_key, fusion_cfg))
     if defence is not None and defence.enabled and senders:
-        late = encoded[weights.key("late")]
-        late.agents_detected(cfg.cache_score_threshold)  # decoded for late fusion anyway: the senders' boxes
-        start = time.perf_counter()
-        kept = agreeing_senders(late, senders, cfg)
-        record.gate_ms = 1e3 * (time.perf_counter() - start)
-        if len(kept) < len(senders):  # the gate dropped a sender: every method fuses only the others
-            record.gated = len(senders) - len(kept)
+        kept = _gate(record, late, senders, cfg)
+        if len(kept) < len(senders):  # every method fuses only the senders that agree
             senders = kept
-            record.n_senders = len(senders)
-            encoded = {key: encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg))
-                       if key in needs_maps else None for key, det in detectors.items()}
+            late = encode_frame(detectors[late_key], frame, senders, weights.fusion_for(late_key, fusion_cfg))
+    # each detector encodes once, with the senders the gate kept (late's encoding serves its own key)
+    encoded = {key: late if key == late_key else
+               encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg)) if key in needs_maps else None
+               for key, det in detectors.items()}
     _arm_attack(encoded, frame, senders, perturbation)
     receiver_rays, coverage = None, None
     if defence is not None and defence.enabled and senders:
@@ -585,6 +581,17 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
     return record, encoded, senders
 
 
+def _gate(record: FrameRecord, late: EncodedFrame, senders: Sequence[int], cfg: EvalConfig) -> list[int]:
+    """The defence's agreement gate: the senders kept; what it dropped and its time go into the record."""
+    late.agents_detected(cfg.cache_score_threshold)  # decoded for late fusion anyway: the senders' boxes
+    start = time.perf_counter()
+    kept = agreeing_senders(late, senders, cfg)
+    record.gate_ms = 1e3 * (time.perf_counter() - start)
+    record.gated = len(senders) - len(kept)
+    record.n_senders = len(kept)
+    return kept
+
+
 def agreeing_senders(late: EncodedFrame, senders: Sequence[int], cfg: EvalConfig) -> list[int]:
     """The senders whose own boxes agree with the receiver's where both see the same cars.
 
@@ -619,9 +626,7 @@ def _defended(record: FrameRecord, name: str, dets: Detections, rays, coverage: 
     """The boxes the receiver's own rays do not refute; what was removed and who is flagged go into the record."""
     start = time.perf_counter()
     kept, removed = filter_detections(dets, rays, defence)
-    # Only confident refuted boxes judge a sender: low-score clutter in free space is routine.
-    confident = removed & (dets.scores >= FLAG_SCORE)
-    flagged = flag_senders(dets.boxes[confident], coverage, grid, defence)
+    flagged = flag_refuted(dets, removed, coverage, grid, defence)
     record.undefended[name] = dets
     record.defence[name] = {"removed": int(removed.sum()), "flagged": int(sum(flagged)), "senders": len(coverage),
                             "ms": 1e3 * (time.perf_counter() - start)}

@@ -399,7 +399,6 @@ def write_report(summary: dict, figs: dict[str, Path], out: Path) -> Path:
     """report.md: the tables and figures, in the order of the paper's experiment section."""
     out = Path(out)
     cfg = summary["config"]
-    main = _methods(summary)
     counts = summary["counts"]
     lines = ["# coff evaluation report", ""]
     lines += [f"Data: `{cfg.get('data', '?')}` split `{cfg.get('split', '?')}`; weights `{cfg.get('weights', '?')}` "
@@ -564,12 +563,6 @@ def resolve_device(device: str) -> str:
     return resolve(device)
 
 
-def _attack_targets(perturbation) -> dict:
-    """What the attack aimed at, per frame: the spoofed and the erased boxes (receiver frame)."""
-    return {"fake_boxes": {k: np.asarray(v).tolist() for k, v in perturbation.fake_boxes.items()},
-            "erased_boxes": {k: np.asarray(v).tolist() for k, v in perturbation.erased.items()}}
-
-
 def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", out: Path = Path("report"),
                    trained_weights: str | None = None, fusion_cfg=None, cfg: EvalConfig | None = None,
                    device: str = "auto", max_frames: int | None = None, progress: bool = True,
@@ -614,6 +607,6 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", ou
                           n_frames=n, progress=progress, perturbation=perturbation, defence=defence)
     context = {"data": str(data), "split": split, **weights_context, "device": device,
                "perturbation": perturbation.to_dict(), "defence": dataclasses.asdict(defence),
-               "skip_first": skip_first, "attack_targets": _attack_targets(perturbation)}
+               "skip_first": skip_first, "attack_targets": perturbation.targets()}
     summary = summarize(run, cfg, fusion_cfg, context)
     return summary, write_outputs(run, summary, cfg, out)

@@ -37,7 +37,8 @@ HISTORY = 3  # frames each scenario keeps back: the 300 ms of the longest delay 
 def run_sweeps(dataset, weight_set, out: Path, cfg: EvalConfig, fusion_cfg, context: dict,
                sweeps: dict = SWEEPS, seed: int = 0, defence: DefenceConfig | None = None,
                max_frames: int | None = None, progress: bool = True) -> dict:
-    """Every setting of ``sweeps`` on ``dataset``: ``{sweep: [{"label", "summary_path", "ap", ...}]}``."""
+    """Every setting of ``sweeps`` on ``dataset``: ``{sweep: [{"label", "metrics", "ap", ...}]}`` and the
+    erase attack's success rate (measured against the clean setting's pass)."""
     defence = defence or DefenceConfig()
     available = count_frames(dataset, HISTORY)
     n = available if max_frames is None else min(max_frames, available)
@@ -52,60 +53,63 @@ def run_sweeps(dataset, weight_set, out: Path, cfg: EvalConfig, fusion_cfg, cont
             if p not in cache:
                 cache[p] = _one_setting(dataset, weight_set, p, defence, cfg, fusion_cfg, context, n,
                                         out / sweep / _slug(label), progress)
-            results.setdefault(sweep, []).append({"label": label, **cache[p]})
+            results.setdefault(sweep, []).append({"label": label, **cache[p][0]})
+    clean = cache.get(Perturbation(seed=seed))
+    erase = next((row for row in results.get("attack", []) if row["label"] == "erase"), None)
     return {"frames": n, "skip_first": HISTORY, "seed": seed, "defence": dataclasses.asdict(defence),
-            "sweeps": results}
+            "sweeps": results, "erase_success": erase_success(erase, clean[1], cfg) if clean and erase else {}}
 
 
-def _one_setting(dataset, weight_set, p: Perturbation, defence: DefenceConfig, cfg: EvalConfig, fusion_cfg,
-                 context: dict, n: int, out: Path, progress: bool) -> dict:
-    from coff.eval.report import _attack_targets, write_metrics
+def _pass(dataset, weight_set, p: Perturbation, defence: DefenceConfig, cfg: EvalConfig, fusion_cfg, context: dict,
+          n: int, progress: bool, path: Path):
+    """One pass over the frames under ``p``: (its run, its summary, written to ``path``)."""
+    from coff.eval.report import write_metrics
 
-    start = time.perf_counter()
     frames = itertools.islice(perturbed_frames(dataset, p, HISTORY), n)
     run = run_experiments(weight_set, frames, fusion_cfg, cfg, n_frames=n, progress=progress, perturbation=p,
                           defence=defence)
     summary = summarize(run, cfg, fusion_cfg, {**context, "perturbation": p.to_dict(),
                                                "defence": dataclasses.asdict(defence), "skip_first": HISTORY,
-                                               "attack_targets": _attack_targets(p)})
-    path = write_metrics(summary, out / "metrics.json")
+                                               "attack_targets": p.targets()})
+    write_metrics(summary, path)
+    return run, summary
+
+
+def _one_setting(dataset, weight_set, p: Perturbation, defence: DefenceConfig, cfg: EvalConfig, fusion_cfg,
+                 context: dict, n: int, out: Path, progress: bool) -> tuple[dict, list]:
+    """(the setting's row, its defended records): the defended pass and, when the defence is on, a pass
+    without it (the gate and the map check drop senders before fusion, which one pass cannot undo)."""
+    start = time.perf_counter()
+    run, summary = _pass(dataset, weight_set, p, defence, cfg, fusion_cfg, context, n, progress, out / "metrics.json")
     channel = summary["channel"]
     ap = {m: summary["methods"][m]["all"]["all"]["ap"] for m in METHODS if m in summary["methods"]}
     undefended = {m: block["undefended"]["ap"] for m, block in channel["methods"].items()}
     if defence.enabled:
-        # the gate and the map check drop senders before fusion, which one pass cannot undo: run without
-        frames = itertools.islice(perturbed_frames(dataset, p, HISTORY), n)
-        plain = run_experiments(weight_set, frames, fusion_cfg, cfg, n_frames=n, progress=progress, perturbation=p,
-                                defence=dataclasses.replace(defence, enabled=False))
-        plain_summary = summarize(plain, cfg, fusion_cfg, {**context, "perturbation": p.to_dict()})
-        write_metrics(plain_summary, out / "no_defence" / "metrics.json")
-        undefended = {m: plain_summary["methods"][m]["all"]["all"]["ap"] for m in undefended}
+        _, plain = _pass(dataset, weight_set, p, dataclasses.replace(defence, enabled=False), cfg, fusion_cfg,
+                         context, n, progress, out / "no_defence" / "metrics.json")
+        undefended = {m: plain["methods"][m]["all"]["all"]["ap"] for m in undefended}
     tp = {m: (summary["methods"][m]["all"]["all"]["tp"], channel["methods"][m]["undefended"]["tp"])
           for m in channel["methods"]}
-    return {"metrics": str(path), "ap": ap, "ap_undefended": undefended, "tp_defended_undefended": tp,
-            "flagged": {m: b["flagged_sender_share"] for m, b in channel["methods"].items()},
-            "ms_per_sender": {m: b["ms_per_sender"] for m, b in channel["methods"].items()},
-            "spoof_success": channel.get("spoof_success"), "erased_recall": channel.get("erased_recall"),
-            "erased_boxes": summary["config"]["attack_targets"]["erased_boxes"],
-            "seconds": round(time.perf_counter() - start, 1)}
+    row = {"metrics": str(out / "metrics.json"), "ap": ap, "ap_undefended": undefended, "tp_defended_undefended": tp,
+           "flagged": {m: b["flagged_sender_share"] for m, b in channel["methods"].items()},
+           "ms_per_sender": {m: b["ms_per_sender"] for m, b in channel["methods"].items()},
+           "spoof_success": channel.get("spoof_success"), "erased_recall": channel.get("erased_recall"),
+           "erased_boxes": summary["config"]["attack_targets"]["erased_boxes"],
+           "seconds": round(time.perf_counter() - start, 1)}
+    return row, run.records
 
 
-def erase_success(results: dict, dataset, weight_set, cfg, fusion_cfg, context, n: int, progress: bool) -> dict:
-    """Share of erased cars found on the clean channel that the attack hid, per method (defence on / off)."""
+def erase_success(erase: dict, clean_records: list, cfg: EvalConfig) -> dict:
+    """Share of the erased cars found on the clean channel that the attack hid, per method (defence on / off)."""
     from coff.eval.experiments import target_hit_rate, undefended_records
 
-    rows = {r["label"]: r for r in results["sweeps"].get("attack", [])}
-    if "erase" not in rows or not rows["erase"]["erased_boxes"]:
-        return {}
-    clean = Perturbation(seed=results["seed"])
-    frames = itertools.islice(perturbed_frames(dataset, clean, HISTORY), n)
-    run = run_experiments(weight_set, frames, fusion_cfg, cfg, n_frames=n, progress=progress, perturbation=clean,
-                          defence=DefenceConfig(**results["defence"]))
-    targets, out = rows["erase"]["erased_boxes"], {}
+    targets, out = erase["erased_boxes"], {}
+    if not targets:
+        return out
     for m in METHODS:
-        for key, records in (("defended", run.records), ("undefended", undefended_records(run.records))):
+        for key, records in (("defended", clean_records), ("undefended", undefended_records(clean_records))):
             before = target_hit_rate(records, m, targets, cfg.iou_threshold, cfg)
-            after = (rows["erase"]["erased_recall"] or {}).get(m, {}).get(key)
+            after = (erase["erased_recall"] or {}).get(m, {}).get(key)
             out.setdefault(m, {})[key] = None if before in (None, 0) or after is None else 1.0 - after / before
     return out
 
@@ -252,7 +256,7 @@ def mixed_sensor_rows(root: Path, seed: int, scenes: int, frames: int, weight_se
                 write_protocol(folder, "test", sim.name, sim.settings())
         dataset = OPV2VDataset(folder, "test")
         n = count_frames(dataset, HISTORY)
-        row = _one_setting(dataset, weight_set, Perturbation(), DefenceConfig(), cfg, fusion_cfg,
-                           {**context, "data": str(folder)}, n, folder / "eval", progress=True)
+        row, _ = _one_setting(dataset, weight_set, Perturbation(), DefenceConfig(), cfg, fusion_cfg,
+                              {**context, "data": str(folder)}, n, folder / "eval", progress=True)
         rows.append({"label": f"receiver {receiver}, senders {sender}", **row})
     return rows

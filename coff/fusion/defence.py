@@ -333,6 +333,16 @@ def filter_detections(detections: Detections, points, cfg: DefenceConfig) -> tup
     return Detections(detections.boxes[kept], detections.scores[kept]), removed
 
 
+FLAG_SCORE = 0.5  # refuted boxes at least this confident count against a sender (the paper's confidence)
+
+
+def flag_refuted(detections: Detections, removed: np.ndarray, coverage: list[np.ndarray], grid: BEVGrid,
+                 cfg: DefenceConfig) -> list[bool]:
+    """:func:`flag_senders` on the confident boxes ``filter_detections`` removed: low-score clutter in
+    free space is routine and judges nobody."""
+    return flag_senders(detections.boxes[removed & (detections.scores >= FLAG_SCORE)], coverage, grid, cfg)
+
+
 def flag_senders(removed_boxes: np.ndarray, coverage: list[np.ndarray], grid: BEVGrid,
                  cfg: DefenceConfig) -> list[bool]:
     """Which senders hold >= max_conflicts refuted boxes inside their coverage.

@@ -1,7 +1,6 @@
 """The loss curve of a run: ``metrics.jsonl`` (written by the training loop) -> PNG."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from matplotlib.figure import Figure
@@ -11,8 +10,7 @@ def read_metrics(path: str | Path) -> tuple[list[dict], list[dict]]:
     """Split a run's metrics.jsonl into (training rows, validation rows); a torn last line is dropped."""
     from coff.train.checkpoint import read_metrics as read_rows
 
-    rows = read_rows(Path(path).parent) if Path(path).name == "metrics.jsonl" else \
-        [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    rows = read_rows(Path(path).parent)  # the one reader of metrics.jsonl (torn lines, errors naming the line)
     return [r for r in rows if "total" in r], [r for r in rows if "val_loss" in r]
 
 

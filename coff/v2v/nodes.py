@@ -24,7 +24,7 @@ from coff.data.errors import DataError
 from coff.data.opv2v import OPV2VDataset
 from coff.data.types import AgentObservation
 from coff.fusion.config import FusionConfig
-from coff.fusion.defence import MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_senders
+from coff.fusion.defence import MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_refuted
 from coff.fusion.pipeline import fuse_maps, receiver_grid_views
 from coff.fusion.warp import coverage_masks
 from coff.geometry.transforms import matrix_to_pose, pose_to_matrix, sender_to_receiver
@@ -382,9 +382,6 @@ def _wait_for_senders(transport: Transport, own_key: str, count: int, timeout_s:
             log.warning("only %d of %d senders seen after %.0f s", len(transport.seen - {own_key}), count, timeout_s)
 
 
-FLAG_SCORE = 0.5  # refuted boxes this confident count against a sender (as in evaluation)
-
-
 def _plausible_maps(cfg: ReceiverConfig, detector, accepted: list, maps: list, transforms: list,
                     implausible: Counter) -> tuple[list, list, list]:
     """Drop the senders whose map, in the receiver grid, is too dense to be a LiDAR scan (counted)."""
@@ -445,9 +442,8 @@ def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker
         t4 = time.perf_counter()
         raw = detections
         detections, removed = filter_detections(raw, receiver.points, cfg.defence)
-        confident = removed & (raw.scores >= FLAG_SCORE)
-        flagged = flag_senders(raw.boxes[confident], list(coverage_masks(T_s2r, detector.cfg.grid)),
-                               detector.cfg.grid, cfg.defence)
+        flagged = flag_refuted(raw, removed, list(coverage_masks(T_s2r, detector.cfg.grid)), detector.cfg.grid,
+                               cfg.defence)
         implausible["implausible_boxes"] += sum(flagged)
         defence = {"removed_boxes": int(removed.sum()), "ms": _ms(time.perf_counter() - t4)}
     prediction = {"scenario": cfg.scenario, "timestamp": stamp, "receiver": cfg.cav, "fusion": method,
