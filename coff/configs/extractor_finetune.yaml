@@ -54,8 +54,14 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 100
+  val_every: 200
   val_frames: 24
   ckpt_every: 50
   log_every: 10
   num_workers: 0
+  # Real-data augmentations (docs/training.md): random point loss, intensity gain, and cars of other
+  # training frames pasted in where they were seen (SECOND's ground-truth sampling).
+  point_drop: 0.15
+  intensity_jitter: 0.2
+  gt_sampling: 6
+  gt_bank_frames: 200

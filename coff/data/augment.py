@@ -18,6 +18,7 @@ are unchanged.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -130,3 +131,48 @@ def augment_frame(frame: CoopFrame, rng: np.random.Generator, flip_prob: float =
     steps = [_flip()] if rng.random() < flip_prob else []
     steps += [_rotation(float(rng.uniform(*rot_range))), _scaling(float(rng.uniform(*scale_range)))]
     return _apply(frame, steps)
+
+
+# ------------------------------------------------------------- realism: what a real sensor adds
+#
+# Simulated clouds are complete and their intensities clean; real ones lose returns (rain, dark
+# paint, beams that miss) and their intensity depends on the sensor's calibration.  These two act
+# on each agent's points alone: poses and GT stay as they are (visibility counts are not redone,
+# they describe the scene, and min_points filtering keeps working on them).
+
+
+def _with_points(frame: CoopFrame, points: list[np.ndarray]) -> CoopFrame:
+    """A new frame whose agents carry ``points`` (same order); poses, GT and camera are shared."""
+    agents = [dataclasses.replace(a, points=p) for a, p in zip(frame.agents, points)]
+    return dataclasses.replace(frame, agents=agents)
+
+
+def drop_points(frame: CoopFrame, rng: np.random.Generator, max_share: float) -> CoopFrame:
+    """Each agent loses a share drawn uniformly in [0, max_share] of its points, chosen uniformly."""
+    if not 0.0 <= max_share < 1.0:
+        raise ValueError(f"drop_points: max_share must be in [0, 1), got {max_share!r}")
+    kept = []
+    for agent in frame.agents:
+        n = len(agent.points)
+        n_keep = n - int(round(float(rng.uniform(0.0, max_share)) * n))
+        # sorted: the points keep their order (the ray order of a scan)
+        keep = np.sort(rng.choice(n, size=n_keep, replace=False)) if n else np.zeros(0, dtype=np.int64)
+        kept.append(agent.points[keep])
+    return _with_points(frame, kept)
+
+
+def jitter_intensity(frame: CoopFrame, rng: np.random.Generator, sigma: float) -> CoopFrame:
+    """Intensity x a per-agent gain exp(N(0, sigma)) x per-point exp(N(0, sigma/2)), clipped to [0, 1].
+
+    The gain stands for another sensor's calibration, the per-point factor for its noise.
+    """
+    if not sigma >= 0.0:
+        raise ValueError(f"jitter_intensity: sigma must be >= 0, got {sigma!r}")
+    jittered = []
+    for agent in frame.agents:
+        gain = math.exp(float(rng.normal(0.0, sigma)))
+        noise = np.exp(rng.normal(0.0, sigma / 2, size=len(agent.points)))
+        points = agent.points.copy()
+        points[:, 3] = np.clip(points[:, 3] * gain * noise, 0.0, 1.0)
+        jittered.append(points)
+    return _with_points(frame, jittered)

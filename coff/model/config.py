@@ -125,12 +125,18 @@ class TrainConfig:
     ckpt_minutes: float = 5.0  # also checkpoint when this much wall time passed since the last one; 0 disables
     log_every: int = 10  # steps between metrics.jsonl rows
     num_workers: int = 0  # DataLoader workers (reading + augmentation)
+    # realism augmentations for sim-to-real (applied only with augment; 0 leaves them off)
+    point_drop: float = 0.0  # each agent loses a random share in [0, point_drop] of its points
+    intensity_jitter: float = 0.0  # sigma of the log intensity gain (per agent) and noise (per point: sigma/2)
+    gt_sampling: int = 0  # objects pasted per frame by GT sampling (SECOND copy-paste)
+    gt_bank_frames: int = 200  # training frames, evenly spaced over the set, the GT-sampling bank is cut from
 
     def __post_init__(self):
         if self.schedule not in ("onecycle", "cosine"):
             raise ValueError(f"TrainConfig.schedule must be 'onecycle' or 'cosine', got {self.schedule!r}")
         for name, low in (("batch_size", 1), ("epochs", 1), ("ckpt_every", 1), ("log_every", 1),
-                          ("val_every", 0), ("val_frames", 0), ("num_workers", 0), ("min_points", 0)):
+                          ("val_every", 0), ("val_frames", 0), ("num_workers", 0), ("min_points", 0),
+                          ("gt_sampling", 0), ("gt_bank_frames", 1)):
             if getattr(self, name) < low:
                 raise ValueError(f"TrainConfig.{name} must be >= {low}, got {getattr(self, name)!r}")
         if self.steps is not None and self.steps < 1:
@@ -145,6 +151,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.grad_clip must be > 0, got {self.grad_clip!r}")
         if not 0 < self.pct_start < 1:
             raise ValueError(f"TrainConfig.pct_start must be in (0, 1), got {self.pct_start!r}")
+        if not 0 <= self.point_drop <= 0.9:  # also rejects NaN
+            raise ValueError(f"TrainConfig.point_drop must be a share in [0, 0.9] (0: off), got {self.point_drop!r}")
+        if not (math.isfinite(self.intensity_jitter) and self.intensity_jitter >= 0):
+            raise ValueError(f"TrainConfig.intensity_jitter must be a finite number >= 0 (0: off), "
+                             f"got {self.intensity_jitter!r}")
         if not (math.isfinite(self.ckpt_minutes) and self.ckpt_minutes >= 0):
             raise ValueError(f"TrainConfig.ckpt_minutes must be a finite number >= 0 (0: no wall-time "
                              f"checkpoints), got {self.ckpt_minutes!r}")

@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from coff.sim.lidar import BUILTIN_LIDARS
 from coff.sim.scenes import SCENARIOS
-from coff.sim.simulate import SPLITS, SimConfig, scenario_configs, simulate_scenario
+from coff.sim.simulate import SPLITS, WORLDS, SimConfig, scenario_configs, simulate_scenario
 
 
 def add_commands(subparsers) -> None:
@@ -28,6 +28,9 @@ def add_commands(subparsers) -> None:
                         "receiver (smallest cav id) keeps --lidar. Layout, traffic, GT and the receiver's "
                         "scans are those of the same run without this flag; only the senders' scans "
                         "differ, and folder names do not, so use another --out (default: --lidar)")
+    p.add_argument("--world", choices=WORLDS,
+                   help="realistic (default): terrain, clutter, people, sensor physics, randomised per scene; "
+                        "clean: the first simulator's flat, empty world and plain sensor (for ablations)")
     p.add_argument("--senders", type=int, dest="n_senders", help="senders per scenario (default: 2)")
     p.add_argument("--scenarios", type=int, default=1, help="number of scenarios K (default: 1)")
     p.add_argument("--frames", type=int, dest="n_frames", help="frames per scenario at 10 Hz (default: 5)")
@@ -76,7 +79,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     """Simulate ``--scenarios`` scenarios and write them with the data package's OPV2V writer."""
     if args.scenarios < 1:
         raise ValueError("--scenarios must be at least 1")
-    fields = {k: getattr(args, k) for k in ("lidar", "sender_lidar", "n_senders", "n_frames", "split", "seed")
+    fields = {k: getattr(args, k) for k in ("lidar", "sender_lidar", "world", "n_senders", "n_frames", "split", "seed")
               if getattr(args, k) is not None}
     if args.scenario not in (None, "mix"):
         fields["scenario"] = args.scenario

@@ -1,264 +1,315 @@
-"""Vectorised LiDAR ray casting against a ground plane, boxes, vertical cylinders and spheroids.
+"""LiDAR ray casting against triangle meshes with Embree, and the sensor's physics.
 
-Every primitive is culled to the block of rays (elevation x azimuth) that can reach it, so a scan
-costs roughly the number of rays that actually land on objects.  True occlusion is the nearest
-hit along each ray.  The ground is the plane z = 0 of the world frame.
+The scene is a :class:`World`: one static mesh (terrain, buildings, vegetation, parked cars) whose
+Embree BVH is built once, plus the moving meshes (traffic, people) at the frame's time with a
+velocity per triangle.  A sweep is cast sector by sector (``LidarModel.sweep_sectors``): each
+sector starts its rays where the sensor is when its columns fire, a return from a moving object is
+moved by the object's velocity times the sector's time offset (so it lies on the object where it is
+then, without rebuilding the BVH per sector), and every point is expressed in the sensor frame at
+the frame's time -- the motion skew of a real, uncorrected spinning LiDAR.
+
+Per ray (docs/simulator.md has the figures each is set from):
+
+* rays pass through transmitting surfaces (glass, wire mesh) with the material's probability and
+  go on to the next surface; a ray that meets the agent's own body returns nothing (its roof and
+  bonnet shadow the lowest beams);
+* the return is detected with a probability that falls with the received signal
+  ``reflectivity * cos(incidence) / range^2`` around the datasheet's 50 % point
+  (``detect_reflectivity`` at ``detect_range``), times the material's specular loss and a small
+  random loss (``dropout``);
+* range noise grows from ``range_noise`` with the beam footprint on oblique surfaces;
+* at depth edges the beam (``beam_divergence_mrad``) straddles two surfaces: some returns land
+  between them (mixed pixels), as behind every real car's outline;
+* intensity = reflectivity x cos(incidence) (retro-reflectors: x 1), with multiplicative noise.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
 
 from coff.sim.lidar import LidarModel
+from coff.sim.materials import DROP, REFLECTIVITY, RETRO, TRANSMIT
+from coff.sim.mesh import GROUND, PERSON, STATIC, Mesh
 
-# Surface types and their mean reflectivity (intensity in [0, 1]); index = surface code.
-SURFACES = ("ground", "body", "cabin", "building", "wall", "trunk", "canopy", "pole")
-SURFACE_INTENSITY = np.array([0.10, 0.55, 0.25, 0.40, 0.35, 0.30, 0.18, 0.65])
-SURFACE = {name: i for i, name in enumerate(SURFACES)}
-STATIC = -1  # owner id of anything that is not a vehicle
-NO_HIT = -2  # owner id of the ground
-
-
-def _empty(cols: int) -> np.ndarray:
-    return np.zeros((0, cols), dtype=np.float64)
+NO_HIT = GROUND  # owner of returns from the terrain (kept for readers of older code)
+MAX_PASSES = 4  # surfaces one ray may pass through (glass in, glass out, a fence) before giving up
+EDGE_JUMP = 0.5  # metres between neighbouring returns that mark a depth edge
+__all__ = ["MeshScene", "World", "RayGrid", "Scan", "cast_ranges", "cast_scan", "STATIC", "GROUND", "PERSON",
+           "NO_HIT"]
 
 
-def _ints() -> np.ndarray:
-    return np.zeros(0, dtype=np.int64)
+class MeshScene:
+    """One Embree BVH over a mesh: nearest hit of many rays."""
+
+    def __init__(self, mesh: Mesh, velocity: np.ndarray | None = None):
+        self.mesh = mesh
+        self.normals = mesh.normals()
+        self.velocity = np.zeros((mesh.n_faces, 3)) if velocity is None else np.asarray(velocity, dtype=np.float64)
+        self._scene = None
+        if mesh.n_faces:
+            self._scene = rtcore_scene.EmbreeScene()
+            TriangleMesh(self._scene, mesh.triangles().astype(np.float32))
+
+    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) distance to the nearest hit (inf: none) and (N,) face index (-1: none)."""
+        n = len(origins)
+        if self._scene is None or n == 0:
+            return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+        hit = self._scene.run(np.ascontiguousarray(origins, dtype=np.float32),
+                              np.ascontiguousarray(directions, dtype=np.float32), output=1)
+        face = np.where(hit["geomID"] >= 0, hit["primID"], -1).astype(np.int64)
+        return np.where(face >= 0, hit["tfar"].astype(np.float64), np.inf), face
 
 
 @dataclass
-class Geometry:
-    """World-frame primitives, each with an owner id (vehicle id or -1) and a surface code."""
+class World:
+    """What a LiDAR sees: a static mesh, the moving meshes as a function of time, the reflectivities.
 
-    boxes: np.ndarray = field(default_factory=lambda: _empty(7))  # (Nb, 7) x,y,z,l,w,h,yaw
-    box_owner: np.ndarray = field(default_factory=_ints)
-    box_surface: np.ndarray = field(default_factory=_ints)
-    cylinders: np.ndarray = field(default_factory=lambda: _empty(5))  # (Nc, 5) cx,cy,z0,z1,r
-    cyl_owner: np.ndarray = field(default_factory=_ints)
-    cyl_surface: np.ndarray = field(default_factory=_ints)
-    spheroids: np.ndarray = field(default_factory=lambda: _empty(5))  # (Ns, 5) cx,cy,cz,r_h,r_v
-    sph_owner: np.ndarray = field(default_factory=_ints)
-    sph_surface: np.ndarray = field(default_factory=_ints)
+    ``moving(t)`` gives the moving mesh at time ``t`` and each triangle's (F, 3) velocity in m/s.
+    """
 
-    def __post_init__(self):
-        self.boxes = np.asarray(self.boxes, dtype=np.float64).reshape(-1, 7)
-        self.cylinders = np.asarray(self.cylinders, dtype=np.float64).reshape(-1, 5)
-        self.spheroids = np.asarray(self.spheroids, dtype=np.float64).reshape(-1, 5)
-        for name in ("box_owner", "box_surface", "cyl_owner", "cyl_surface", "sph_owner", "sph_surface"):
-            setattr(self, name, np.asarray(getattr(self, name), dtype=np.int64).reshape(-1))
-        if not (len(self.boxes) == len(self.box_owner) == len(self.box_surface)
-                and len(self.cylinders) == len(self.cyl_owner) == len(self.cyl_surface)
-                and len(self.spheroids) == len(self.sph_owner) == len(self.sph_surface)):
-            raise ValueError("Geometry: every primitive needs one owner and one surface")
+    static: Mesh
+    moving: Callable[[float], tuple[Mesh, np.ndarray]] = field(default=lambda t: (Mesh(), np.zeros((0, 3))))
+    reflectivity: np.ndarray = field(default_factory=lambda: REFLECTIVITY.copy())  # per material code
+    _static_scene: MeshScene | None = field(default=None, init=False, repr=False)
+    _moving_cache: dict = field(default_factory=dict, init=False, repr=False)
 
-    @staticmethod
-    def concat(parts: list["Geometry"]) -> "Geometry":
-        """Join several geometries into one."""
-        if not parts:
-            return Geometry()
-        return Geometry(**{name: np.concatenate([getattr(p, name) for p in parts])
-                           for name in Geometry.__dataclass_fields__})
+    def scenes_at(self, t: float) -> tuple[MeshScene, MeshScene]:
+        """(static, moving) BVHs at time ``t`` seconds; the moving one is cached per time."""
+        if self._static_scene is None:
+            self._static_scene = MeshScene(self.static)
+        key = round(float(t), 6)
+        if key not in self._moving_cache:
+            if len(self._moving_cache) > 64:  # a long run: forget old sweeps
+                self._moving_cache.clear()
+            self._moving_cache[key] = MeshScene(*self.moving(t))
+        return self._static_scene, self._moving_cache[key]
 
 
 @dataclass
 class Scan:
-    """One agent's returns: points in its sensor frame, what each hit and how far it was."""
+    """One agent's returns: points in its sensor frame, what each hit and its material."""
 
     points: np.ndarray  # (N, 4) float32 x, y, z, intensity
-    owner: np.ndarray  # (N,) int64 vehicle id, STATIC (-1) or NO_HIT (-2) for the ground
-    surface: np.ndarray  # (N,) int64 surface code
-
-
-def _upright_frame(T_world_sensor: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """(xy translation, height, yaw) of a sensor pose; the simulator only casts level sensors."""
-    T = np.asarray(T_world_sensor, dtype=np.float64)
-    if abs(T[2, 0]) > 1e-6 or abs(T[2, 1]) > 1e-6:
-        raise ValueError("cast_scan: the sensor pose must be level (no roll or pitch)")
-    return T[:2, 3], float(T[2, 3]), float(np.arctan2(T[1, 0], T[0, 0]))
-
-
-def _to_sensor_xy(xy: np.ndarray, origin: np.ndarray, yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    d = xy - origin
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+    owner: np.ndarray  # (N,) int64 vehicle id, STATIC (-1), GROUND (-2) or PERSON (-3)
+    surface: np.ndarray  # (N,) int64 material code
 
 
 class RayGrid:
-    """The LiDAR's ray directions as (E, A) component arrays, plus the ground hit of each ray."""
+    """The LiDAR's rays as an (E beams, A columns) grid of unit directions in the sensor frame.
 
-    def __init__(self, lidar: LidarModel):
+    Beam ``e`` fires at ``elevations[e]`` and its column ``j`` at ``azimuths[j] + azimuth_offset[e]``
+    (the per-laser rotational offsets of a real head).  ``fire_time[j]`` is when column ``j`` fires
+    relative to the frame's time: the head spins clockwise seen from above and faces +x at the frame
+    time (KITTI triggers its camera then).
+    """
+
+    def __init__(self, lidar: LidarModel, elevation_offsets_deg: np.ndarray | None = None):
         self.lidar = lidar
-        self.elevations, self.azimuths = lidar.ray_angles()
-        ce, se = np.cos(self.elevations)[:, None], np.sin(self.elevations)[:, None]
-        self.dx = ce * np.cos(self.azimuths)[None]  # (E, A)
-        self.dy = ce * np.sin(self.azimuths)[None]
-        self.dz = np.broadcast_to(se, self.dx.shape).copy()
-        # No exactly-zero component: the slab test would compute 0 * inf on a face through the origin.
-        for d in (self.dx, self.dy, self.dz):
-            d[np.abs(d) < 1e-12] = 1e-12
+        elevations, self.azimuths = lidar.ray_angles()
+        if elevation_offsets_deg is not None:  # one unit's calibration residual (domain randomisation)
+            elevations = elevations + np.radians(elevation_offsets_deg)
+        self.elevations = elevations
+        az = self.azimuths[None, :] + np.radians(lidar.beam_azimuth_offsets())[:, None]  # (E, A)
+        ce = np.cos(elevations)[:, None]
+        self.directions = np.stack([ce * np.cos(az), ce * np.sin(az),
+                                    np.broadcast_to(np.sin(elevations)[:, None], az.shape)], axis=-1)
+        wrapped = np.angle(np.exp(1j * self.azimuths))
+        self.fire_time = -wrapped / (2 * np.pi * lidar.rotation_hz)  # (A,) seconds from the frame time
+        edges = np.linspace(-0.5, 0.5, lidar.sweep_sectors + 1) / lidar.rotation_hz
+        self.sector = np.clip(np.searchsorted(edges, self.fire_time, side="right") - 1, 0, lidar.sweep_sectors - 1)
+        self.sector_time = (edges[:-1] + edges[1:]) / 2
         self.az_step = 2 * np.pi / lidar.n_azimuth
 
-    def ground_range(self, height: float) -> np.ndarray:
-        """(E, A) distance to the plane ``height`` below the sensor (inf for rays going up)."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(self.dz < 0, -height / self.dz, np.inf)
-        return t
-
-    def azimuth_columns(self, centre_az: np.ndarray, half_width: np.ndarray) -> list[np.ndarray]:
-        """Column indices (mod A) covering each interval [centre - half, centre + half]."""
-        lo = np.ceil((centre_az - half_width) / self.az_step).astype(np.int64)
-        hi = np.floor((centre_az + half_width) / self.az_step).astype(np.int64)
-        A = self.lidar.n_azimuth
-        return [np.arange(a, b + 1) % A if b - a + 1 < A else np.arange(A) for a, b in zip(lo, hi)]
-
-    def elevation_rows(self, lo: np.ndarray, hi: np.ndarray) -> list[slice]:
-        """Row slices of the beams whose elevation lies in each [lo, hi]."""
-        a = np.searchsorted(self.elevations, lo, side="left")
-        b = np.searchsorted(self.elevations, hi, side="right")
-        return [slice(int(i), int(j)) for i, j in zip(a, b)]
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.directions.shape[:2]
 
 
-def _angular_blocks(grid: RayGrid, centre_xy: np.ndarray, radius: np.ndarray, z_lo: np.ndarray,
-                    z_hi: np.ndarray, max_range: float):
-    """Yield (index, rows, cols) of the ray block that can reach each primitive's bounding cylinder."""
-    dist = np.hypot(centre_xy[:, 0], centre_xy[:, 1])
-    inside = dist <= radius + 1e-3
-    near = np.maximum(dist - radius, 1e-3)
-    far = dist + radius
-    centre_az = np.arctan2(centre_xy[:, 1], centre_xy[:, 0])
-    half = np.where(inside, np.pi, np.arcsin(np.clip(radius / np.maximum(dist, 1e-9), 0, 1)))
-    # A bottom below the sensor is steepest from the nearest point, a top above it likewise.
-    el_lo = np.arctan2(z_lo, np.where(z_lo < 0, near, far))
-    el_hi = np.arctan2(z_hi, np.where(z_hi > 0, near, far))
-    el_lo = np.where(inside & (z_lo < 0), -np.pi / 2, el_lo)
-    el_hi = np.where(inside & (z_hi > 0), np.pi / 2, el_hi)
-    reachable = np.flatnonzero(near < max_range)
-    if len(reachable) == 0:
-        return
-    cols = grid.azimuth_columns(centre_az[reachable], half[reachable])
-    rows = grid.elevation_rows(el_lo[reachable], el_hi[reachable])
-    for k, i in enumerate(reachable):
-        if rows[k].stop > rows[k].start and len(cols[k]):
-            yield i, rows[k], cols[k]
+def _level_yaw(T: np.ndarray) -> float:
+    if abs(T[2, 0]) > 1e-6 or abs(T[2, 1]) > 1e-6:
+        raise ValueError("cast_scan: the sensor pose must be level (no roll or pitch)")
+    return float(np.arctan2(T[1, 0], T[0, 0]))
 
 
-def _box_range(dx, dy, dz, centre, size, yaw) -> np.ndarray:
-    """Entry distance of rays from the origin into one oriented box (inf where missed).
+@dataclass
+class _Hits:
+    """Per ray of the (E, A) grid: world hit point, range, owner, material, cosine of incidence."""
 
-    Callers silence numpy's divide/invalid warnings (rays parallel to a face give inf / nan).
+    world: np.ndarray  # (E, A, 3)
+    t: np.ndarray  # (E, A) range along the ray from where it started (inf: nothing)
+    owner: np.ndarray
+    material: np.ndarray
+    cos_incidence: np.ndarray
+
+
+def _nearest(scenes, origins, directions):
+    """Nearest hit over the static and moving BVHs: range, owner, material, cos incidence, velocity."""
+    best = np.full(len(origins), np.inf)
+    owner = np.full(len(origins), GROUND, dtype=np.int64)
+    material = np.zeros(len(origins), dtype=np.int64)
+    cos = np.ones(len(origins))
+    velocity = np.zeros((len(origins), 3))
+    for scene in scenes:
+        t, face = scene.intersect(origins, directions)
+        closer = t < best
+        if closer.any():
+            f = face[closer]
+            best[closer] = t[closer]
+            owner[closer] = scene.mesh.owner[f]
+            material[closer] = scene.mesh.material[f]
+            cos[closer] = np.abs(np.einsum("ij,ij->i", scene.normals[f], directions[closer]))
+            velocity[closer] = scene.velocity[f]
+    return best, owner, material, cos, velocity
+
+
+def _trace(world: World, grid: RayGrid, poses: list[np.ndarray], t0: float, exclude_owner: int | None,
+           pass_draws: np.ndarray | None) -> _Hits:
+    """Cast every sector of the sweep; rays go on through transmitting surfaces."""
+    E, A = grid.shape
+    hits = _Hits(np.zeros((E, A, 3)), np.full((E, A), np.inf), np.full((E, A), GROUND, dtype=np.int64),
+                 np.zeros((E, A), dtype=np.int64), np.ones((E, A)))
+    for s, pose in enumerate(poses):
+        cols = np.flatnonzero(grid.sector == s)
+        if len(cols) == 0:
+            continue
+        scenes = world.scenes_at(t0)
+        d = (grid.directions[:, cols].reshape(-1, 3)) @ pose[:3, :3].T
+        origin = np.broadcast_to(pose[:3, 3], d.shape).copy()
+        travelled = np.zeros(len(d))
+        result = [np.full(len(d), np.inf), np.full(len(d), GROUND, dtype=np.int64), np.zeros(len(d), dtype=np.int64),
+                  np.ones(len(d))]
+        shift = np.zeros((len(d), 3))
+        active = np.arange(len(d))
+        for k in range(MAX_PASSES):
+            t, own, mat, cos, vel = _nearest(scenes, origin[active], d[active])
+            through = np.isfinite(t) & (own != exclude_owner if exclude_owner is not None else True)
+            if pass_draws is None:
+                through &= TRANSMIT[mat] >= 0.5
+            else:
+                through &= pass_draws[k][:, cols].reshape(-1)[active] < TRANSMIT[mat]
+            through &= k < MAX_PASSES - 1
+            stop = ~through
+            idx = active[stop]
+            result[0][idx] = travelled[idx] + t[stop]
+            result[1][idx], result[2][idx], result[3][idx] = own[stop], mat[stop], cos[stop]
+            shift[idx] = vel[stop] * grid.sector_time[s]
+            go = active[through]
+            step = t[through] + 1e-3
+            origin[go] += d[go] * step[:, None]
+            travelled[go] += step
+            active = go
+            if len(active) == 0:
+                break
+        view = (slice(None), cols)
+        hits.t[view] = result[0].reshape(E, len(cols))
+        hits.owner[view] = result[1].reshape(E, len(cols))
+        hits.material[view] = result[2].reshape(E, len(cols))
+        hits.cos_incidence[view] = result[3].reshape(E, len(cols))
+        with np.errstate(invalid="ignore"):
+            hits.world[view] = (pose[:3, 3] + d * result[0][:, None] + shift).reshape(E, len(cols), 3)
+    return hits
+
+
+def _sweep_poses(grid: RayGrid, pose: np.ndarray, pose_at: Callable[[float], np.ndarray] | None) -> list:
+    if pose_at is None:
+        return [pose] * grid.lidar.sweep_sectors
+    return [np.asarray(pose_at(float(dt)), dtype=np.float64) for dt in grid.sector_time]
+
+
+def cast_ranges(grid: RayGrid, world: World, T_world_sensor: np.ndarray, exclude_owner: int | None = None,
+                t: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noise-free (E, A) range, owner and material of each ray from a still sensor (no sweep motion).
+
+    Rays go through surfaces that transmit at least half the time (glass); a ray that meets
+    ``exclude_owner`` gets range inf (it is shadowed, as in :func:`cast_scan`).
     """
-    c, s = np.cos(yaw), np.sin(yaw)
-    # Ray origin and directions in the box's own frame.
-    ox, oy, oz = -(c * centre[0] + s * centre[1]), -(-s * centre[0] + c * centre[1]), -centre[2]
-    lx, ly = c * dx + s * dy, -s * dx + c * dy
-    half = size / 2
-    t_near = t_far = None
-    for o, d, h in ((ox, lx, half[0]), (oy, ly, half[1]), (oz, dz, half[2])):
-        inv = 1.0 / d
-        t1, t2 = (-h - o) * inv, (h - o) * inv
-        lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
-        t_near = lo if t_near is None else np.maximum(t_near, lo)
-        t_far = hi if t_far is None else np.minimum(t_far, hi)
-    hit = (t_near <= t_far) & (t_near > 0)
-    return np.where(hit, t_near, np.inf)
+    _level_yaw(T_world_sensor)
+    hits = _trace(world, grid, [np.asarray(T_world_sensor, dtype=np.float64)] * grid.lidar.sweep_sectors, t,
+                  None, None)
+    if exclude_owner is not None:
+        hits.t[hits.owner == exclude_owner] = np.inf
+    return hits.t, hits.owner, hits.material
 
 
-def _quadratic_entry(a, b, c) -> np.ndarray:
-    """Smallest positive root of a t^2 + b t + c = 0 where the origin is outside (c > 0)."""
-    disc = b * b - 4 * a * c
-    t = (-b - np.sqrt(disc)) / (2 * a)  # nan where disc < 0: masked below
-    ok = (disc >= 0) & (a > 0) & (c > 0) & (t > 0)
-    return np.where(ok, t, np.inf)
+@dataclass
+class _Draws:
+    """Every random number of one sweep, drawn for every ray so the draws do not depend on the scene."""
+
+    passes: np.ndarray
+    detect: np.ndarray
+    range_noise: np.ndarray
+    intensity: np.ndarray
+    mix: np.ndarray
+    mix_at: np.ndarray
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, shape) -> "_Draws":
+        return cls(rng.random((MAX_PASSES, *shape)), rng.random(shape), rng.standard_normal(shape),
+                   rng.standard_normal(shape), rng.random(shape), rng.random(shape))
 
 
-def _cylinder_range(dx, dy, dz, cx, cy, z0, z1, r) -> np.ndarray:
-    """Entry distance into a vertical cylinder's side wall (its caps are never seen from a car)."""
-    a = dx * dx + dy * dy
-    b = -2 * (cx * dx + cy * dy)
-    c = cx * cx + cy * cy - r * r
-    t = _quadratic_entry(a, b, c)
-    z = t * dz
-    return np.where((z >= z0) & (z <= z1), t, np.inf)
+def _detection_probability(lidar: LidarModel, reflectivity: np.ndarray, hits: _Hits) -> np.ndarray:
+    """P(return): a soft threshold on the received signal, times specular and random losses."""
+    m = hits.material
+    gain = np.where(RETRO[m], 1.0, hits.cos_incidence ** lidar.incidence_exponent)
+    with np.errstate(divide="ignore"):
+        signal = reflectivity[m] * gain / np.maximum(hits.t, 0.1) ** 2
+    threshold = lidar.detect_reflectivity / lidar.detect_range ** 2
+    z = np.log(np.maximum(signal, 1e-30) / threshold) / lidar.detect_softness
+    return (1.0 - lidar.dropout) * (1.0 - DROP[m]) / (1.0 + np.exp(-np.clip(z, -50, 50)))
 
 
-def _spheroid_range(dx, dy, dz, cx, cy, cz, rh, rv) -> np.ndarray:
-    """Entry distance into an upright spheroid (circular in plan, radius rh; half height rv)."""
-    ux, uy, uz = dx / rh, dy / rh, dz / rv
-    px, py, pz = -cx / rh, -cy / rh, -cz / rv
-    a = ux * ux + uy * uy + uz * uz
-    b = 2 * (px * ux + py * uy + pz * uz)
-    c = px * px + py * py + pz * pz - 1.0
-    return _quadratic_entry(a, b, c)
+def _mixed_pixels(lidar: LidarModel, grid: RayGrid, t: np.ndarray, draws: _Draws) -> np.ndarray:
+    """Ranges with some edge returns moved between the two surfaces the beam straddles."""
+    out = t.copy()
+    share = min(1.0, 1e-3 * lidar.beam_divergence_mrad / grid.az_step) * 0.5
+    for shift in (1, -1):
+        neighbour = np.roll(t, shift, axis=1)
+        with np.errstate(invalid="ignore"):
+            edge = np.isfinite(t) & np.isfinite(neighbour) & (t - neighbour > EDGE_JUMP)
+        mixed = edge & (draws.mix < share)
+        out[mixed] = neighbour[mixed] + draws.mix_at[mixed] * (t[mixed] - neighbour[mixed])
+    return out
 
 
-def _sensor_frame_primitives(geometry: Geometry, origin: np.ndarray, height: float, yaw: float):
-    """Yield (kind, sensor-frame parameters, bounding centre xy, radius, z_lo, z_hi, owner, surface)."""
-    g = geometry
-    centre = np.column_stack([_to_sensor_xy(g.boxes[:, :2], origin, yaw), g.boxes[:, 2] - height])
-    params = np.column_stack([centre, g.boxes[:, 3:6], g.boxes[:, 6] - yaw])
-    yield ("box", params, centre[:, :2], 0.5 * np.hypot(g.boxes[:, 3], g.boxes[:, 4]),
-           centre[:, 2] - g.boxes[:, 5] / 2, centre[:, 2] + g.boxes[:, 5] / 2, g.box_owner, g.box_surface)
-    xy = _to_sensor_xy(g.cylinders[:, :2], origin, yaw)
-    z0, z1 = g.cylinders[:, 2] - height, g.cylinders[:, 3] - height
-    yield ("cylinder", np.column_stack([xy, z0, z1, g.cylinders[:, 4]]), xy, g.cylinders[:, 4], z0, z1,
-           g.cyl_owner, g.cyl_surface)
-    xy = _to_sensor_xy(g.spheroids[:, :2], origin, yaw)
-    cz = g.spheroids[:, 2] - height
-    yield ("spheroid", np.column_stack([xy, cz, g.spheroids[:, 3:5]]), xy, g.spheroids[:, 3],
-           cz - g.spheroids[:, 4], cz + g.spheroids[:, 4], g.sph_owner, g.sph_surface)
+def cast_scan(grid: RayGrid, world: World, T_world_sensor: np.ndarray, rng: np.random.Generator,
+              exclude_owner: int | None = None, noise: bool = True, t: float = 0.0,
+              pose_at: Callable[[float], np.ndarray] | None = None) -> Scan:
+    """One LiDAR sweep: points in the sensor frame at ``T_world_sensor``, with their labels.
 
-
-def _primitive_range(kind: str, dx, dy, dz, p: np.ndarray) -> np.ndarray:
-    if kind == "box":
-        return _box_range(dx, dy, dz, p[:3], p[3:6], p[6])
-    if kind == "cylinder":
-        return _cylinder_range(dx, dy, dz, *p)
-    return _spheroid_range(dx, dy, dz, *p)
-
-
-def cast_ranges(grid: RayGrid, geometry: Geometry, T_world_sensor: np.ndarray,
-                exclude_owner: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Noise-free nearest hit per ray: (E, A) range, owner id and surface code."""
-    origin, height, yaw = _upright_frame(T_world_sensor)
-    best = grid.ground_range(height)
-    # One label per ray (0 = ground, k = k-th primitive) keeps the inner loop to one extra array.
-    label = np.zeros(best.shape, dtype=np.int64)
-    owners, surfaces = [np.array([NO_HIT])], [np.array([SURFACE["ground"]])]
-    n_labels = 1
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for kind, params, xy, radius, z_lo, z_hi, own, surf in _sensor_frame_primitives(geometry, origin, height,
-                                                                                         yaw):
-            keep = np.ones(len(own), bool) if exclude_owner is None else own != exclude_owner
-            index = np.flatnonzero(keep)
-            for i, rows, cols in _angular_blocks(grid, xy[index], radius[index], z_lo[index], z_hi[index],
-                                                 grid.lidar.max_range):
-                view = (rows, cols)
-                t = _primitive_range(kind, grid.dx[view], grid.dy[view], grid.dz[view], params[index[i]])
-                current = best[view]
-                closer = t < current
-                if closer.any():
-                    best[view] = np.where(closer, t, current)
-                    label[view] = np.where(closer, n_labels + i, label[view])
-            owners.append(own[index])
-            surfaces.append(surf[index])
-            n_labels += len(index)
-    return best, np.concatenate(owners)[label], np.concatenate(surfaces)[label]
-
-
-def cast_scan(grid: RayGrid, geometry: Geometry, T_world_sensor: np.ndarray, rng: np.random.Generator,
-              exclude_owner: int | None = None, noise: bool = True) -> Scan:
-    """One LiDAR sweep from a level sensor pose: noisy points in the sensor frame and their labels."""
+    ``t`` is the frame's time in the world (seconds), ``pose_at(dt)`` the sensor pose ``dt`` seconds
+    from it (None: the sensor stands still).  ``noise=False`` turns off every random effect: rays go
+    through glass, every hit returns, no noise, no mixed pixels.
+    """
     lidar = grid.lidar
-    best, owner, surface = cast_ranges(grid, geometry, T_world_sensor, exclude_owner)
-    valid = (best >= lidar.min_range) & (best <= lidar.max_range)
-    # Noise is drawn for every ray (not only the hits) so the draws do not depend on the scene.
-    range_noise = rng.normal(0.0, lidar.range_noise, best.shape) if noise else np.zeros(best.shape)
-    intensity_noise = rng.normal(0.0, lidar.intensity_noise, best.shape) if noise else np.zeros(best.shape)
-    dropped = rng.random(best.shape) < lidar.dropout if noise else np.zeros(best.shape, bool)
-    valid &= ~dropped
-    t = best[valid] + range_noise[valid]
-    intensity = np.clip(SURFACE_INTENSITY[surface[valid]] + intensity_noise[valid], 0.0, 1.0)
-    points = np.column_stack([grid.dx[valid] * t, grid.dy[valid] * t, grid.dz[valid] * t, intensity])
-    return Scan(points=points.astype(np.float32), owner=owner[valid], surface=surface[valid])
+    _level_yaw(T_world_sensor)
+    pose = np.asarray(T_world_sensor, dtype=np.float64)
+    draws = _Draws.draw(rng, grid.shape) if noise else None
+    hits = _trace(world, grid, _sweep_poses(grid, pose, pose_at), t, exclude_owner,
+                  None if draws is None else draws.passes)
+    valid = np.isfinite(hits.t) & (hits.owner != (exclude_owner if exclude_owner is not None else -99))
+    inv = np.linalg.inv(pose)
+    with np.errstate(invalid="ignore"):
+        local = hits.world @ inv[:3, :3].T + inv[:3, 3]
+    r = np.linalg.norm(local, axis=-1)
+    intensity = world.reflectivity[hits.material] * np.where(RETRO[hits.material], 1.0,
+                                                              hits.cos_incidence ** lidar.incidence_exponent)
+    if draws is not None:
+        valid &= draws.detect < _detection_probability(lidar, world.reflectivity, hits)
+        # The footprint of a divergent beam spans depths on an oblique surface.
+        tan = np.sqrt(np.maximum(1 - hits.cos_incidence ** 2, 0)) / np.maximum(hits.cos_incidence, 0.1)
+        footprint = 0.5e-3 * lidar.beam_divergence_mrad * np.where(np.isfinite(r), r, 0) * tan
+        noisy = _mixed_pixels(lidar, grid, np.where(valid, r, np.nan), draws)
+        noisy = noisy + draws.range_noise * np.hypot(lidar.range_noise, footprint)
+        scale = np.divide(noisy, r, out=np.ones_like(r), where=valid & (r > 0))
+        local = local * scale[..., None]
+        r = np.where(valid, noisy, r)
+        intensity = intensity * np.exp(lidar.intensity_noise * draws.intensity)
+    valid &= (r >= lidar.min_range) & (r <= lidar.max_range)
+    points = np.column_stack([local[valid], np.clip(intensity[valid], 0.0, 1.0)])
+    return Scan(points=points.astype(np.float32), owner=hits.owner[valid], surface=hits.material[valid])

@@ -10,8 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coff.sim.actors import StaticBuilder, Vehicle, make_vehicle, sample_kind, sample_length, vehicles_geometry
-from coff.sim.raycast import Geometry
+from coff.sim.actors import StaticBuilder, Vehicle, make_vehicle, sample_kind, sample_length
+from coff.sim.terrain import Road
+from coff.sim.world import Strip
 
 SCENARIOS = ("multilane", "intersection", "parking")
 LANE_WIDTH = 3.5
@@ -40,21 +41,30 @@ class Lane:
 
 @dataclass
 class Scene:
-    """Static occluders plus vehicles; the first ``n_agents`` vehicles are the agents, receiver first."""
+    """A layout: vehicles (the first ``n_agents`` are the agents, receiver first), the roads, the
+    static occluders and the strips where clutter may stand (:mod:`coff.sim.world` dresses it)."""
 
     kind: str
-    static: Geometry
+    static: StaticBuilder
     vehicles: list[Vehicle]
     n_agents: int
     relations: list[str] = field(default_factory=list)  # how each sender relates to the receiver
+    roads: list[Road] = field(default_factory=list)
+    strips: list[Strip] = field(default_factory=list)
 
     @property
     def agents(self) -> list[Vehicle]:
         return self.vehicles[:self.n_agents]
 
-    def geometry_at(self, t: float) -> Geometry:
-        """All primitives at time ``t`` seconds."""
-        return Geometry.concat([self.static, vehicles_geometry(self.vehicles, t)])
+    @property
+    def parked(self) -> list[Vehicle]:
+        """Vehicles that never move (they join the static mesh)."""
+        return [v for v in self.vehicles[self.n_agents:] if v.speed == 0]
+
+    @property
+    def traffic(self) -> list[Vehicle]:
+        """The agents and every vehicle that moves."""
+        return self.agents + [v for v in self.vehicles[self.n_agents:] if v.speed != 0]
 
 
 @dataclass
@@ -248,9 +258,14 @@ def build_multilane(rng: np.random.Generator, params: LayoutParams) -> Scene:
                 static.pole(x, walk, rng.uniform(5.0, 8.0))
             x += rng.uniform(9.0, 22.0)
         _building_row(rng, static, True, -half_len, half_len, side * (road + 5.5))
-    if rng.random() < 0.5:
+    median = rng.random() < 0.5
+    if median:
         static.wall(-half_len, 0.0, half_len, 0.0, rng.uniform(0.8, 1.1), thickness=0.5)  # median barrier
-    return Scene("multilane", static.geometry(), vehicles, len(agents), chosen)
+    lanes = tuple(sign * k * LANE_WIDTH for k in range(1, n) for sign in (-1, 1))
+    roads = [Road((0.0, 0.0), "x", 2 * half_len, road + 2.3, lane_marks=lanes,
+                  solid_marks=(-road, road) if median else (-road, 0.0, road))]
+    strips = [Strip((-half_len, side * (road + 3.9)), (half_len, side * (road + 3.9)), 2.6) for side in (-1, 1)]
+    return Scene("multilane", static, vehicles, len(agents), chosen, roads, strips)
 
 
 def build_intersection(rng: np.random.Generator, params: LayoutParams) -> Scene:
@@ -301,7 +316,15 @@ def build_intersection(rng: np.random.Generator, params: LayoutParams) -> Scene:
                 car.x, car.y = side * (road + 1.2), car.x
                 car.yaw = np.pi / 2 if side > 0 else -np.pi / 2
             vehicles += parked_b
-    return Scene("intersection", static.geometry(), vehicles, len(agents), chosen)
+    lanes = tuple(sign * k * LANE_WIDTH for k in range(1, n) for sign in (-1, 1))
+    roads = [Road((0.0, 0.0), axis, 2 * half_len, road + 2.3, lane_marks=lanes, solid_marks=(-road, 0.0, road))
+             for axis in ("x", "y")]
+    strips = []
+    for sign in (-1, 1):
+        for side in (-1, 1):
+            a, b, c = sign * (walk + 1.0), sign * half_len, side * (road + 3.4)
+            strips += [Strip((a, c), (b, c), 1.8), Strip((c, a), (c, b), 1.8)]
+    return Scene("intersection", static, vehicles, len(agents), chosen, roads, strips)
 
 
 def build_parking(rng: np.random.Generator, params: LayoutParams) -> Scene:
@@ -349,7 +372,11 @@ def build_parking(rng: np.random.Generator, params: LayoutParams) -> Scene:
         static.building(side * 100.0, -outer, side * (100.0 + rng.uniform(15, 30)), outer, rng.uniform(6, 15))
         for x in np.arange(-50.0, 51.0, 25.0):
             static.pole(x, side * (outer - 0.6), 7.0)
-    return Scene("parking", static.geometry(), vehicles, len(agents), chosen)
+    roads = [Road((0.0, 0.0), "x", 200.0, outer - 0.4)]
+    strips = [Strip((-55.0, y - depth / 2 - strip / 2), (55.0, y - depth / 2 - strip / 2), 1.6, "planting")
+              for k, y in enumerate(edges) if 0 < k < len(edges) - 1]
+    strips += [Strip((-95.0, side * (outer - 1.2)), (95.0, side * (outer - 1.2)), 1.0, "edge") for side in (-1, 1)]
+    return Scene("parking", static, vehicles, len(agents), chosen, roads, strips)
 
 
 BUILDERS = {"multilane": build_multilane, "intersection": build_intersection, "parking": build_parking}

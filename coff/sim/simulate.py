@@ -25,11 +25,16 @@ from coff.data.types import AgentObservation, CoopFrame, GroundTruth
 from coff.geometry.conventions import FRAME_RATE_HZ
 from coff.geometry.transforms import pose_to_matrix
 from coff.sim.lidar import LidarModel
-from coff.sim.raycast import RayGrid, Scan, cast_scan
+from coff.sim.raycast import RayGrid, Scan, World, cast_scan
 from coff.sim.scenes import SCENARIOS, LayoutParams, Scene, build_scene
+from coff.sim.style import SceneStyle, sample_style
+from coff.sim.terrain import Terrain
+from coff.sim.world import dress, ground_z, make_world
 
 SPLITS = ("train", "validate", "test")
-SIM_VERSION = 1
+WORLDS = ("realistic", "clean")
+MOVER_REACH = 150.0  # metres: movers farther than this from every agent are not meshed (> any max_range)
+SIM_VERSION = 2  # 2: triangle meshes, Embree, sensor physics, clutter, domain randomisation
 
 
 @dataclass
@@ -56,6 +61,7 @@ class SimConfig:
     dropout: float | None = None
     intensity_noise: float | None = None
     sender_lidar: str | None = None  # the senders' LiDAR (built-in name or YAML path); None: ``lidar``
+    world: str = "realistic"  # realistic: clutter, terrain, sensor physics, randomised per scene; clean: none
     name: str = field(init=False)  # scenario folder name, e.g. intersection_7_000 (the same whatever the LiDARs)
     lidar_model: LidarModel = field(init=False, repr=False)  # the receiver's
     sender_lidar_model: LidarModel = field(init=False, repr=False)  # the senders' (``lidar_model`` when None)
@@ -65,6 +71,8 @@ class SimConfig:
             raise ValueError(f"SimConfig.scenario: {self.scenario!r} is not one of {SCENARIOS}")
         if self.split not in SPLITS:
             raise ValueError(f"SimConfig.split: {self.split!r} is not one of {SPLITS}")
+        if self.world not in WORLDS:
+            raise ValueError(f"SimConfig.world: {self.world!r} is not one of {WORLDS}")
         if self.n_senders < 0 or self.n_frames < 1:
             raise ValueError("SimConfig: need n_senders >= 0 and n_frames >= 1")
         lo, hi = (float(v) for v in self.sender_distance)
@@ -89,6 +97,8 @@ class SimConfig:
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
         d["sender_distance"] = list(self.sender_distance)
+        if d["world"] == "realistic":
+            del d["world"]  # the default is left out, as sender_lidar below
         if d["sender_lidar"] is None:
             # Unset, it is left out, so a one-LiDAR config's dict (and data_protocol.yaml) is what it was
             # before mixed sensors existed and reuse checks that compare it still match.
@@ -126,7 +136,10 @@ class SimConfig:
         return f"{self.first_timestamp + self.timestamp_step * frame:06d}"
 
     def rng(self, *stream: int) -> np.random.Generator:
-        """A generator for one stream of this scenario (0: layout; 1, frame, agent: sensor noise)."""
+        """A generator for one stream of this scenario.
+
+        0: layout; 1, frame, agent: sensor noise; 2: dressing (clutter, façades); 3: style.
+        """
         return np.random.default_rng([self.seed, SPLITS.index(self.split), self.index, *stream])
 
 
@@ -143,9 +156,45 @@ def build_scenario(cfg: SimConfig) -> Scene:
     return build_scene(cfg.scenario, cfg.rng(0), params)
 
 
-def sensor_pose(x: float, y: float, yaw: float, mount_height: float) -> np.ndarray:
-    """4x4 sensor->world pose of a level roof LiDAR above ground point (x, y)."""
-    return pose_to_matrix([x, y, mount_height, 0.0, np.degrees(yaw), 0.0])
+@dataclass
+class Simulation:
+    """A scenario ready to render: its layout, style, terrain, meshes and each agent's rays."""
+
+    cfg: SimConfig
+    scene: Scene
+    style: SceneStyle
+    terrain: Terrain
+    world: World
+    grid: RayGrid  # the receiver's
+    sender_grid: RayGrid
+
+
+def _unit_grid(model: LidarModel, style: SceneStyle, keep_dropout: bool) -> RayGrid:
+    unit = style.lidar(model)
+    if keep_dropout:  # an explicit --dropout wins over the style's draw
+        unit = dataclasses.replace(unit, dropout=model.dropout)
+    offsets = None if style.elevation_offsets_deg is None else np.resize(style.elevation_offsets_deg, model.n_beams)
+    return RayGrid(unit, offsets)
+
+
+def prepare(cfg: SimConfig, scene: Scene | None = None) -> Simulation:
+    """Dress ``cfg``'s layout (or ``scene``) and build its meshes and rays."""
+    scene = build_scenario(cfg) if scene is None else scene
+    style = sample_style(cfg.rng(3), cfg.lidar_model.n_beams, cfg.world == "realistic")
+    dressing = dress(cfg.rng(2), scene.roads, scene.static, scene.strips, scene.parked, style,
+                     lot=scene.kind == "parking")
+    # One reach for every LiDAR: which movers are meshed must not depend on the senders' model, or
+    # ties between touching triangles could go another way in the receiver's scan.
+    world = make_world(dressing, scene.traffic, style, scene.agents, MOVER_REACH)
+    grid = _unit_grid(cfg.lidar_model, style, cfg.dropout is not None)
+    sender_grid = grid if cfg.sender_lidar_model is cfg.lidar_model else \
+        _unit_grid(cfg.sender_lidar_model, style, cfg.dropout is not None)
+    return Simulation(cfg, scene, style, dressing.terrain, world, grid, sender_grid)
+
+
+def sensor_pose(x: float, y: float, yaw: float, height: float) -> np.ndarray:
+    """4x4 sensor->world pose of a level LiDAR at height ``height`` (world z) above ground point (x, y)."""
+    return pose_to_matrix([x, y, height, 0.0, np.degrees(yaw), 0.0])
 
 
 def _points_per_object(owner: np.ndarray, ids: np.ndarray, lookup: np.ndarray) -> np.ndarray:
@@ -155,46 +204,46 @@ def _points_per_object(owner: np.ndarray, ids: np.ndarray, lookup: np.ndarray) -
     return np.bincount(index[index >= 0], minlength=len(ids)).astype(np.int64)
 
 
-def render_frame(cfg: SimConfig, scene: Scene, grid: RayGrid, frame: int,
-                 sender_grid: RayGrid | None = None) -> tuple[CoopFrame, list[Scan]]:
+def agent_pose(sim: Simulation, agent, t: float, mount_height: float) -> np.ndarray:
+    """The agent's LiDAR pose at time ``t``: level, ``mount_height`` above the terrain under it."""
+    x, y, yaw, _ = agent.state(t)
+    return sensor_pose(x, y, yaw, float(sim.terrain.height(np.array(x), np.array(y))) + mount_height)
+
+
+def render_frame(sim: Simulation, frame: int) -> tuple[CoopFrame, list[Scan]]:
     """One cooperative frame at ``frame`` / 10 Hz, plus each agent's labelled scan (for tests and stats).
 
-    ``grid`` is the receiver's rays, ``sender_grid`` the senders' (default: ``grid`` when the
-    senders share the receiver's LiDAR, else a grid of ``cfg.sender_lidar_model``).  Each agent's
-    LiDAR sits at its own grid's mount height.
+    Each agent's LiDAR sits at its own grid's mount height; its sweep moves with it.
     """
-    if sender_grid is None:
-        sender_grid = grid if cfg.sender_lidar_model is cfg.lidar_model else RayGrid(cfg.sender_lidar_model)
+    cfg, scene = sim.cfg, sim.scene
     t = frame / FRAME_RATE_HZ
-    geometry = scene.geometry_at(t)
     receiver = scene.agents[0]
     gt_vehicles = [v for v in scene.vehicles if v.vid != receiver.vid]
     ids = np.array([v.vid for v in gt_vehicles], dtype=np.int64)
-    boxes = np.stack([v.world_box(t) for v in gt_vehicles]) if gt_vehicles else np.zeros((0, 7))
+    z = ground_z(sim.terrain, gt_vehicles, t)
+    boxes = np.stack([v.world_box(t, g) for v, g in zip(gt_vehicles, z)]) if gt_vehicles else np.zeros((0, 7))
     lookup = np.full(max(v.vid for v in scene.vehicles) + 1, -1, dtype=np.int64)
     lookup[ids] = np.arange(len(ids))
     agents, scans, visibility = [], [], {}
     for k, agent in enumerate(scene.agents):
-        x, y, yaw, speed = agent.state(t)
-        rays = grid if k == 0 else sender_grid
-        pose = sensor_pose(x, y, yaw, rays.lidar.mount_height)
-        # The agent's own body is not in its scan, as a roof LiDAR does not see its own roof.
-        scan = cast_scan(rays, geometry, pose, cfg.rng(1, frame, k), exclude_owner=agent.vid)
+        rays = sim.grid if k == 0 else sim.sender_grid
+        mount = rays.lidar.mount_height
+        pose = agent_pose(sim, agent, t, mount)
+        scan = cast_scan(rays, sim.world, pose, cfg.rng(1, frame, k), exclude_owner=agent.vid, t=t,
+                         pose_at=lambda dt, a=agent: agent_pose(sim, a, t + dt, mount))
         scans.append(scan)
         visibility[agent.vid] = _points_per_object(scan.owner, ids, lookup)
-        agents.append(AgentObservation(cav_id=agent.vid, pose=pose, points=scan.points, speed=speed * 3.6,
-                                       true_pose=pose.copy()))
+        agents.append(AgentObservation(cav_id=agent.vid, pose=pose, points=scan.points,
+                                       speed=agent.state(t)[3] * 3.6, true_pose=pose.copy()))
     gt = GroundTruth(boxes=boxes, ids=ids, visibility=visibility, kinds=[v.kind for v in gt_vehicles])
     return CoopFrame(scenario=cfg.name, timestamp=cfg.timestamp(frame), agents=agents, gt=gt), scans
 
 
 def simulate_scenario(cfg: SimConfig) -> Iterator[CoopFrame]:
     """Yield ``cfg.n_frames`` cooperative frames of one scenario; receiver = agents[0], smallest cav_id."""
-    scene = build_scenario(cfg)
-    grid = RayGrid(cfg.lidar_model)
-    sender_grid = grid if cfg.sender_lidar_model is cfg.lidar_model else RayGrid(cfg.sender_lidar_model)
+    sim = prepare(cfg)
     for frame in range(cfg.n_frames):
-        yield render_frame(cfg, scene, grid, frame, sender_grid)[0]
+        yield render_frame(sim, frame)[0]
 
 
 def scenario_configs(base: SimConfig, kind: str, count: int) -> list[SimConfig]:

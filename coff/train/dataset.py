@@ -8,34 +8,80 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 import torch
 
+from coff.data.gt_sampling import ObjectBank, paste_objects
 from coff.data.types import CoopFrame
 from coff.geometry.camera import points_in_fov
 from coff.geometry.grid import BEVGrid
 
 
-class TrainFrames(torch.utils.data.Dataset):
-    """Wraps a frame sequence; ``dataset[(i, epoch)]`` is frame i, augmented if enabled."""
+@dataclass(frozen=True)
+class Realism:
+    """The augmentations that make simulated frames look like real ones (0: off; TrainConfig's fields)."""
 
-    def __init__(self, frames: Sequence[CoopFrame], seed: int = 0, augment: bool = True):
+    point_drop: float = 0.0  # each agent loses a share in [0, point_drop] of its points
+    intensity_jitter: float = 0.0  # sigma of the log intensity gain
+    gt_sampling: int = 0  # bank objects pasted per frame
+    gt_bank_frames: int = 200  # training frames, evenly spaced, the bank is cut from
+
+    @classmethod
+    def of(cls, train_cfg) -> "Realism":
+        return cls(train_cfg.point_drop, train_cfg.intensity_jitter, train_cfg.gt_sampling, train_cfg.gt_bank_frames)
+
+
+class TrainFrames(torch.utils.data.Dataset):
+    """Wraps a frame sequence; ``dataset[(i, epoch)]`` is frame i, augmented if enabled.
+
+    Augmentation order: GT sampling, flip/rotate/scale, point drop, intensity jitter, all drawn
+    from one rng seeded by (seed, epoch, index).  An augmentation left at 0 draws nothing, so the
+    frames of a run without it are those of coff before it existed.
+    """
+
+    def __init__(self, frames: Sequence[CoopFrame], seed: int = 0, augment: bool = True,
+                 realism: Realism = Realism(), bank: ObjectBank | None = None):
         self.frames = frames
         self.seed = int(seed)
         self.augment = augment
-        self._augment_frame = _import_augment() if augment else None
+        self.realism = realism
+        self._bank = bank
+        self._augment = _import_augment() if augment else None
 
     def __len__(self) -> int:
         return len(self.frames)
 
+    def object_bank(self) -> ObjectBank:
+        """The GT-sampling bank, cut once from evenly spaced training frames (camera-cropped).
+
+        Call it before DataLoader workers fork, so that they share it instead of each cutting its own.
+        """
+        if self._bank is None:
+            n = len(self.frames)
+            picks = np.unique(np.linspace(0, n - 1, min(n, self.realism.gt_bank_frames)).round().astype(int))
+            self._bank = ObjectBank.from_frames([camera_cropped(self.frames[int(i)]) for i in picks])
+        return self._bank
+
     def __getitem__(self, key) -> CoopFrame:
         index, epoch = key if isinstance(key, tuple) else (key, 0)
         frame = camera_cropped(self.frames[index])
-        if self._augment_frame is not None:
+        if self._augment is not None:
             rng = np.random.default_rng([self.seed, int(epoch), int(index)])
-            frame = self._augment_frame(frame, rng)
+            frame = self._augmented(frame, rng)
+        return frame
+
+    def _augmented(self, frame: CoopFrame, rng: np.random.Generator) -> CoopFrame:
+        real, aug = self.realism, self._augment
+        if real.gt_sampling > 0:
+            frame = paste_objects(frame, rng, self.object_bank(), real.gt_sampling)
+        frame = aug.augment_frame(frame, rng)
+        if real.point_drop > 0:
+            frame = aug.drop_points(frame, rng, real.point_drop)
+        if real.intensity_jitter > 0:
+            frame = aug.jitter_intensity(frame, rng, real.intensity_jitter)
         return frame
 
 
@@ -54,12 +100,13 @@ def camera_cropped(frame: CoopFrame) -> CoopFrame:
 
 
 def _import_augment():
+    """The coff.data.augment module, or None (with a warning) where it is not available."""
     try:
-        from coff.data.augment import augment_frame
+        from coff.data import augment
     except ModuleNotFoundError:
         warnings.warn("coff.data.augment is not available: training without augmentation")
         return None
-    return augment_frame
+    return augment
 
 
 def collate_frames(batch: list[CoopFrame]) -> list[CoopFrame]:

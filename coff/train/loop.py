@@ -34,7 +34,7 @@ from coff.model.config import ModelConfig, TrainConfig
 from coff.model.detector import CooperativeDetector
 from coff.model.device import resolve_device
 from coff.train import checkpoint as ckpt
-from coff.train.dataset import TrainFrames, collate_frames, epoch_batches, training_boxes
+from coff.train.dataset import Realism, TrainFrames, collate_frames, epoch_batches, training_boxes
 from coff.train.distributed import DistInfo, barrier, broadcast_buffers, init_from_env
 
 TRAINABLE_FUSIONS = ("ego", "early", "fcooper", "coff", "coff_noenh")
@@ -181,7 +181,9 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
             objective, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(detector.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
 
-    data = TrainFrames(train_frames, train_cfg.seed, train_cfg.augment)
+    data = TrainFrames(train_frames, train_cfg.seed, train_cfg.augment, Realism.of(train_cfg))
+    if train_cfg.augment and train_cfg.gt_sampling > 0:
+        data.object_bank()  # cut here, once: DataLoader workers fork with it instead of each cutting one
     batches_of = lambda epoch: epoch_batches(len(data), train_cfg.batch_size, train_cfg.seed, epoch,
                                              info.rank, info.world_size)
     steps_per_epoch = len(batches_of(0))

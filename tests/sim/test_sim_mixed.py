@@ -6,10 +6,12 @@ import pytest
 import yaml
 
 from coff.sim.lidar import LidarModel
-from coff.sim.raycast import RayGrid
-from coff.sim.simulate import SimConfig, build_scenario, render_frame, simulate_scenario
+from coff.sim.simulate import SimConfig, build_scenario, prepare, render_frame, simulate_scenario
 
 BASE = SimConfig(scenario="intersection", lidar="vlp16", n_senders=2, n_frames=2, seed=13, split="test")
+# Ring checks need beams where the model puts them: the clean world has no per-unit calibration
+# jitter and no motion during the sweep (the realistic one moves points off their ring).
+CLEAN = dataclasses.replace(BASE, world="clean")
 
 
 @pytest.fixture(scope="module")
@@ -17,6 +19,12 @@ def pair():
     """(one-LiDAR frames, VLP-16 receiver + HDL-64 senders frames) of the same seed."""
     mixed = dataclasses.replace(BASE, sender_lidar="hdl64")
     return list(simulate_scenario(BASE)), list(simulate_scenario(mixed))
+
+
+@pytest.fixture(scope="module")
+def clean_pair():
+    mixed = dataclasses.replace(CLEAN, sender_lidar="hdl64")
+    return list(simulate_scenario(CLEAN)), list(simulate_scenario(mixed))
 
 
 def rings(points: np.ndarray, model: LidarModel) -> np.ndarray:
@@ -33,16 +41,19 @@ def test_receiver_cloud_pose_and_gt_are_bit_identical(pair):
         assert (a.scenario, a.timestamp) == (b.scenario, b.timestamp)
         assert [s.cav_id for s in a.agents] == [s.cav_id for s in b.agents]
         assert a.receiver.points.tobytes() == b.receiver.points.tobytes()
+        mounts = LidarModel.load("hdl64").mount_height - LidarModel.load("vlp16").mount_height
         for x, y in zip(a.agents, b.agents):  # same layout and traffic: every agent where it was
-            assert x.pose.tobytes() == y.pose.tobytes() and x.speed == y.speed
+            assert x.pose[:2].tobytes() == y.pose[:2].tobytes() and x.speed == y.speed
+            expected = 0.0 if x is a.receiver else mounts  # only the senders' mount heights differ
+            assert y.pose[2, 3] - x.pose[2, 3] == pytest.approx(expected, abs=1e-9)
         assert a.gt.boxes.tobytes() == b.gt.boxes.tobytes()
         assert a.gt.ids.tobytes() == b.gt.ids.tobytes() and a.gt.kinds == b.gt.kinds
         rid = a.receiver.cav_id
         np.testing.assert_array_equal(a.gt.visibility[rid], b.gt.visibility[rid])
 
 
-def test_senders_scan_with_the_sender_lidar(pair):
-    plain, mixed = pair
+def test_senders_scan_with_the_sender_lidar(clean_pair):
+    plain, mixed = clean_pair
     vlp16, hdl64 = LidarModel.load("vlp16"), LidarModel.load("hdl64")
     for a, b in zip(plain, mixed):
         assert len(np.unique(rings(a.receiver.points, vlp16))) <= 16
@@ -56,12 +67,12 @@ def test_senders_scan_with_the_sender_lidar(pair):
 
 
 def test_reverse_mix_hdl64_receiver_vlp16_senders():
-    plain = SimConfig(scenario="multilane", lidar="hdl64", n_senders=1, n_frames=1, seed=4)
+    plain = SimConfig(scenario="multilane", lidar="hdl64", n_senders=1, n_frames=1, seed=4, world="clean")
     mixed = dataclasses.replace(plain, sender_lidar="vlp16")
     scene = build_scenario(plain)
     assert [v.size.tobytes() for v in scene.vehicles] == [v.size.tobytes() for v in build_scenario(mixed).vehicles]
-    a, _ = render_frame(plain, scene, RayGrid(plain.lidar_model), 0)
-    b, _ = render_frame(mixed, scene, RayGrid(mixed.lidar_model), 0)  # sender grid built from the config
+    a, _ = render_frame(prepare(plain), 0)
+    b, _ = render_frame(prepare(mixed), 0)  # sender grid built from the config
     assert a.receiver.points.tobytes() == b.receiver.points.tobytes()
     assert len(b.senders[0].points) < len(a.senders[0].points) / 2.5
     assert len(np.unique(rings(b.senders[0].points, LidarModel.load("vlp16")))) <= 16
@@ -71,7 +82,8 @@ def test_mount_heights_follow_each_model_unless_overridden(tmp_path):
     low = LidarModel.load("hdl32").to_dict() | {"name": "low32", "mount_height": 1.7}
     path = tmp_path / "low32.yaml"
     path.write_text(yaml.safe_dump(low))
-    cfg = SimConfig(scenario="parking", lidar="vlp16", sender_lidar=str(path), n_senders=1, n_frames=1, seed=2)
+    cfg = SimConfig(scenario="parking", lidar="vlp16", sender_lidar=str(path), n_senders=1, n_frames=1, seed=2,
+                    world="clean")  # flat ground: the pose's z is the mount height
     assert cfg.agent_lidar(0) is cfg.lidar_model and cfg.agent_lidar(1) is cfg.sender_lidar_model
     frame = next(simulate_scenario(cfg))
     assert frame.receiver.pose[2, 3] == pytest.approx(1.8) and frame.senders[0].pose[2, 3] == pytest.approx(1.7)

@@ -6,13 +6,17 @@ import pytest
 import yaml
 
 from coff.data.errors import DataError
-from coff.geometry.boxes import box_corners, points_in_boxes
+from coff.geometry.boxes import points_in_boxes
 from coff.geometry.iou import bev_intersection_area
 from coff.geometry.transforms import transform_points
 from coff.sim.actors import VEHICLE_SIZES
-from coff.sim.raycast import RayGrid
+from coff.sim.materials import material_code
+from coff.sim.mesh import GROUND, PERSON
 from coff.sim.scenes import SCENARIOS
-from coff.sim.simulate import SimConfig, build_scenario, render_frame, scenario_configs, simulate_scenario
+from coff.sim.simulate import SimConfig, build_scenario, prepare, render_frame, scenario_configs, simulate_scenario
+from coff.sim.world import ground_z
+
+SIMS = {}
 
 
 @pytest.fixture(scope="module")
@@ -21,9 +25,16 @@ def rendered():
     out = {}
     for kind in SCENARIOS:
         cfg = SimConfig(scenario=kind, n_senders=2, seed=11)
-        scene = build_scenario(cfg)
-        out[kind] = (cfg, scene, *render_frame(cfg, scene, RayGrid(cfg.lidar_model), 0))
+        sim = prepare(cfg)
+        SIMS[kind] = sim
+        out[kind] = (cfg, sim.scene, *render_frame(sim, 0))
     return out
+
+
+def world_boxes(kind: str, t: float) -> dict:
+    sim = SIMS[kind]
+    vehicles = sim.scene.vehicles
+    return {v.vid: v.world_box(t, z) for v, z in zip(vehicles, ground_z(sim.terrain, vehicles, t))}
 
 
 def frame_bytes(cfg):
@@ -40,16 +51,20 @@ def test_same_seed_same_bytes_different_seed_or_split_differs():
 @pytest.mark.parametrize("kind", SCENARIOS)
 def test_points_on_each_vehicle_lie_in_its_world_box(rendered, kind):
     cfg, scene, frame, scans = rendered[kind]
-    boxes = {v.vid: v.world_box(0.0) for v in scene.vehicles}
+    boxes = world_boxes(kind, 0.0)
+    speed = {v.vid: v.state(0.0)[3] for v in scene.vehicles}
     checked = 0
     for agent, scan in zip(frame.agents, scans):
         world = transform_points(scan.points, agent.pose)
         for vid in np.unique(scan.owner[scan.owner >= 0]):
             mine = world[scan.owner == vid]
-            if len(mine) < 10:
+            if len(mine) < 30:
                 continue
-            inside = points_in_boxes(mine, boxes[vid][None], margin=0.2)[0]
-            assert inside.mean() >= 0.9, (kind, agent.cav_id, vid)
+            # Mirrors stick out of the box; a moving car is seen where it is when each column fires
+            # (up to half a sweep, 0.05 s, from the frame time), as on a real spinning LiDAR.
+            margin = 0.3 + 0.05 * speed[vid]
+            inside = points_in_boxes(mine, boxes[vid][None], margin=margin)[0]
+            assert inside.mean() >= 0.85, (kind, agent.cav_id, vid)  # mixed pixels at edges aside
             checked += 1
     assert checked >= 10
 
@@ -61,11 +76,12 @@ def test_vehicle_seen_by_two_agents_lands_in_the_same_world_box(rendered):
     shared = [v for v in both if (scans[0].owner == v).sum() >= 10 and (scans[1].owner == v).sum() >= 10]
     assert shared, "no vehicle seen well by two agents"
     gt_index = {int(i): k for k, i in enumerate(frame.gt.ids)}
+    speed = {v.vid: v.state(0.0)[3] for v in scene.vehicles}
     for vid in shared:
         box = frame.gt.boxes[gt_index[int(vid)]][None]
         for agent, scan in ((a, scans[0]), (b, scans[1])):
             world = transform_points(scan.points[scan.owner == vid], agent.pose)
-            assert points_in_boxes(world, box, margin=0.2)[0].mean() >= 0.9
+            assert points_in_boxes(world, box, margin=0.3 + 0.05 * speed[vid])[0].mean() >= 0.9
 
 
 @pytest.mark.parametrize("kind", SCENARIOS)
@@ -79,7 +95,8 @@ def test_agents_gt_and_visibility(rendered, kind):
         assert 10.0 <= d <= 60.0
         assert s.cav_id in frame.gt.ids  # senders are GT objects for the others
     assert receiver.cav_id not in frame.gt.ids
-    assert abs(receiver.pose[2, 3] - cfg.lidar_model.mount_height) < 1e-9
+    ground = SIMS[kind].terrain.height(receiver.pose[0, 3], receiver.pose[1, 3])
+    assert abs(receiver.pose[2, 3] - ground - cfg.lidar_model.mount_height) < 1e-9
     assert len(frame.gt.kinds) == len(frame.gt.ids) == len(np.unique(frame.gt.ids))
     for agent, scan in zip(frame.agents, scans):
         vis = frame.gt.visibility[agent.cav_id]
@@ -98,11 +115,13 @@ def test_vehicle_sizes_tight_boxes_and_no_collisions(rendered, kind):
         (l0, l1), (w0, w1), (h0, h1) = VEHICLE_SIZES[v.kind]
         l, w, h = v.size
         assert l0 - 1e-9 <= l <= l1 + 1e-9 and w0 - 1e-9 <= w <= w1 + 1e-9 and h0 - 1e-9 <= h <= h1 + 1e-9
-        assert len(v.parts) >= 2 and v.parts[1, 4] < v.parts[0, 4]  # the cabin / cab is narrower
-        corners = box_corners(v.geometry(0.0).boxes).reshape(-1, 3)
-        assert points_in_boxes(corners, v.world_box(0.0)[None], margin=1e-6).all()
+    for v in scene.vehicles[:40]:  # the mesh fills its box; only the mirrors stick out of its sides
+        lo, hi = v.mesh.bounds()
+        l, w, h = v.size
+        assert np.all(hi[:2] <= [l / 2 + 1e-6, w / 2 + 0.25]) and np.all(lo[:2] >= [-l / 2 - 1e-6, -w / 2 - 0.25])
+        assert lo[2] >= -1e-6 and hi[2] <= h + 1e-6 and hi[0] - lo[0] >= 0.95 * l
     for t in (0.0, 0.9):
-        boxes = np.stack([v.world_box(t) for v in scene.vehicles])
+        boxes = np.stack(list(world_boxes(kind, t).values()))
         overlap = bev_intersection_area(boxes, boxes)
         np.fill_diagonal(overlap, 0.0)
         assert overlap.max() < 0.05, f"{kind}: vehicles collide at t={t}"
@@ -183,3 +202,34 @@ def test_cli_config_file_sets_fields_and_flags_override(tmp_path):
     assert written == ["multilane_2_000", "multilane_2_001"]
     stamps = sorted(p.name for p in (tmp_path / "out" / "train" / "multilane_2_000").rglob("*.pcd"))
     assert stamps == ["000068.pcd", "000068.pcd"]  # one frame, two agents
+
+
+@pytest.mark.parametrize("kind", SCENARIOS)
+def test_realistic_world_has_clutter_terrain_and_lossy_sensor(rendered, kind):
+    cfg, scene, frame, scans = rendered[kind]
+    sim = SIMS[kind]
+    owners = np.concatenate([s.owner for s in scans])
+    surfaces = np.concatenate([s.surface for s in scans])
+    assert (owners == PERSON).sum() > 0 or kind == "parking"  # pedestrians and cyclists on the walkways
+    assert (surfaces == material_code("foliage")).sum() > 100  # leaves, not smooth canopies
+    paint = np.isin(surfaces, [material_code(p) for p in ("paint_black", "paint_grey", "paint_white")])
+    assert (surfaces == material_code("glass")).sum() < 0.2 * paint.sum()  # glass mostly passes or drops
+    z = sim.terrain.height(np.linspace(-30, 30, 61), np.full(61, 1.0))
+    if kind != "parking":
+        assert np.ptp(z) > 0.01  # camber and grade: the ground is not one plane
+    rays = sim.grid.shape[0] * sim.grid.shape[1]
+    assert len(frame.receiver.points) < 0.95 * rays  # rays are lost to range, incidence, sky and specular paint
+
+
+def test_clean_world_is_flat_and_empty_and_keeps_the_layout():
+    real = SimConfig(scenario="multilane", n_senders=1, n_frames=1, seed=8)
+    clean = dataclasses.replace(real, world="clean")
+    a, b = prepare(real), prepare(clean)
+    assert [v.size.tobytes() for v in a.scene.vehicles] == [v.size.tobytes() for v in b.scene.vehicles]
+    frame, scans = render_frame(b, 0)
+    assert not (scans[0].owner == PERSON).any()
+    ground = frame.receiver.points[scans[0].owner == GROUND]
+    np.testing.assert_allclose(ground[:, 2], -clean.lidar_model.mount_height, atol=0.15)
+    assert clean.to_dict()["world"] == "clean" and "world" not in real.to_dict()
+    with pytest.raises(ValueError, match="world"):
+        SimConfig(world="cartoon")
