@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from coff.geometry.grid import BEVGrid
-from coff.sim.actors import make_vehicle
-from coff.sim.raycast import RayGrid, cast_scan
+from coff.sim.actors import make_vehicle, vehicles_mesh
+from coff.sim.raycast import RayGrid, World, cast_scan
 from coff.sim.scenes import SCENARIOS
-from coff.sim.simulate import SimConfig, build_scenario, render_frame, sensor_pose
+from coff.sim.simulate import SimConfig, prepare, render_frame, sensor_pose
+from coff.sim.world import ground_z
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "simulator.md"
@@ -33,12 +34,11 @@ def time_frames(lidar: str, n_scenes: int, n_frames: int) -> list[float]:
         for seed in range(n_scenes):
             cfg = SimConfig(scenario=kind, lidar=lidar, n_senders=1, n_frames=n_frames, seed=seed)
             start = time.perf_counter()
-            scene = build_scenario(cfg)
-            grid = RayGrid(cfg.lidar_model)
+            sim = prepare(cfg)
             build = time.perf_counter() - start
             for f in range(n_frames):
                 start = time.perf_counter()
-                render_frame(cfg, scene, grid, f)
+                render_frame(sim, f)
                 times.append(time.perf_counter() - start + build / n_frames)
     return times
 
@@ -50,10 +50,9 @@ def motivation(kind: str, n_senders: int, n_scenes: int, n_frames: int) -> dict:
     for seed in range(n_scenes):
         cfg = SimConfig(scenario=kind, lidar="vlp16", n_senders=n_senders, n_frames=n_frames, seed=seed,
                         split="test")
-        scene = build_scenario(cfg)
-        rays = RayGrid(cfg.lidar_model)
+        sim = prepare(cfg)
         for f in range(n_frames):
-            frame = render_frame(cfg, scene, rays, f)[0]
+            frame = render_frame(sim, f)[0]
             in_range = grid.contains(frame.gt_in_receiver_frame())
             own = frame.gt.visibility[frame.receiver.cav_id][in_range]
             other = np.max([frame.gt.visibility[s.cav_id][in_range] for s in frame.senders], axis=0)
@@ -61,18 +60,19 @@ def motivation(kind: str, n_senders: int, n_scenes: int, n_frames: int) -> dict:
             total += int(in_range.sum())
             hidden_seen += int(candidates.sum())
             seen_any += int(((own >= 5) | (other >= 5)).sum())
-            occluded += _occluded_count(scene, rays, frame, np.flatnonzero(in_range)[candidates], f / 10.0)
+            occluded += _occluded_count(sim, frame, np.flatnonzero(in_range)[candidates], f / 10.0)
     return {"kind": kind, "senders": n_senders, "gt": total, "share": hidden_seen / max(total, 1),
             "share_of_seen": hidden_seen / max(seen_any, 1), "occluded": occluded / max(total, 1)}
 
 
-def _occluded_count(scene, rays: RayGrid, frame, gt_index: np.ndarray, t: float) -> int:
+def _occluded_count(sim, frame, gt_index: np.ndarray, t: float) -> int:
     """How many of these GT vehicles would get >= 5 receiver points with nothing in the way."""
-    by_id = {v.vid: v for v in scene.vehicles}
+    by_id = {v.vid: v for v in sim.scene.vehicles}
     count = 0
     for i in gt_index:
-        alone = by_id[int(frame.gt.ids[i])].geometry(t)
-        scan = cast_scan(rays, alone, frame.receiver.pose, np.random.default_rng(0), noise=False)
+        car = by_id[int(frame.gt.ids[i])]
+        alone = World(static=vehicles_mesh([car], t, ground_z(sim.terrain, [car], t)))
+        scan = cast_scan(sim.grid, alone, frame.receiver.pose, np.random.default_rng(0), noise=False)
         count += int(len(scan.points) - (scan.owner < 0).sum() >= 5)
     return count
 
@@ -83,8 +83,7 @@ def points_vs_range(lidar: str, n_scenes: int) -> dict:
     for kind in SCENARIOS:
         for seed in range(n_scenes):
             cfg = SimConfig(scenario=kind, lidar=lidar, n_senders=1, n_frames=1, seed=seed, split="test")
-            scene = build_scenario(cfg)
-            frame = render_frame(cfg, scene, RayGrid(cfg.lidar_model), 0)[0]
+            frame = render_frame(prepare(cfg), 0)[0]
             for agent in frame.agents:
                 d = np.hypot(*(frame.gt.boxes[:, :2] - agent.pose[:2, 3]).T)
                 n = frame.gt.visibility[agent.cav_id]
@@ -108,10 +107,10 @@ def isolated_car(lidar: str) -> list[int]:
     out = []
     for centre in RANGE_BINS[:-1] + 5:
         car = make_vehicle(rng, 1, "car", float(centre), 0.0, 0.0, length=4.6)
-        car.parts[:, 4] *= 1.8 / car.size[1]  # a fixed 1.8 m wide, ~1.5 m high car
-        car.parts[:, [2, 5]] *= 1.5 / car.size[2]
-        scan = cast_scan(grid, car.geometry(0.0), sensor_pose(0, 0, 0, cfg.lidar_model.mount_height), rng,
-                         noise=False)
+        car.dims = np.array([4.6, 1.8, 1.5])  # a fixed 4.6 x 1.8 x 1.5 m car (its shape is still random)
+        car.body = "sedan"
+        scan = cast_scan(grid, World(static=vehicles_mesh([car], 0.0)),
+                         sensor_pose(0, 0, 0, cfg.lidar_model.mount_height), rng, noise=False)
         out.append(int((scan.owner == 1).sum()))
     return out
 
@@ -136,10 +135,26 @@ def plot(curves: list[dict], isolated: dict[str, list[int]], path: Path) -> None
     fig.savefig(path, dpi=110)
 
 
+def _motivation_lines(n_scenes: int) -> list[str]:
+    lines = ["", "Motivation statistic (vlp16, split=test seeds 0..N-1, 3 frames each): share of GT vehicles in the "
+             "receiver's range (x in [0, 70.4], y in [-40, 40]) with < 5 receiver points but >= 5 points "
+             "from some sender; target >= 15 %. 'occlusion only' counts just those the receiver would see "
+             "with >= 5 points if nothing stood in the way (the rest are hidden by range sparsity alone).", "",
+             "| scenario | senders | GT vehicles in range | share of all in range | of those seen by anyone | "
+             "occlusion only |", "|---|---|---|---|---|---|"]
+    for kind in ("intersection", "parking", "multilane"):
+        for senders in (1, 2, 3):
+            m = motivation(kind, senders, n_scenes, 3)
+            lines.append(f"| {kind} | {senders} | {m['gt']} | {100 * m['share']:.1f} % | "
+                         f"{100 * m['share_of_seen']:.1f} % | {100 * m['occluded']:.1f} % |")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=4, help="scenes per scenario kind for timing")
-    parser.add_argument("--stat-scenes", type=int, default=15, help="scenes per kind for the motivation statistic")
+    parser.add_argument("--stat-scenes", type=int, default=15,
+                        help="scenes per kind for the motivation statistic (0: leave it out, e.g. to time alone)")
     parser.add_argument("--write-docs", action="store_true",
                         help="replace the results block of docs/simulator.md and its plot (tracked files)")
     parser.add_argument("--out", type=Path, default=Path("bench_results"),
@@ -156,18 +171,9 @@ def main() -> None:
         lines.append(f"| {lidar} | {model.n_beams} x {model.n_azimuth} | {t.mean():.3f} | {np.median(t):.3f} | "
                      f"{t.max():.3f} | <= {target} |")
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    lines += ["", f"Peak memory (ru_maxrss of the whole benchmark process): {peak_mb:.0f} MB (target <= 2048 MB).", "",
-              "Motivation statistic (vlp16, split=test seeds 0..N-1, 3 frames each): share of GT vehicles in the "
-              "receiver's range (x in [0, 70.4], y in [-40, 40]) with < 5 receiver points but >= 5 points "
-              "from some sender; target >= 15 %. 'occlusion only' counts just those the receiver would see "
-              "with >= 5 points if nothing stood in the way (the rest are hidden by range sparsity alone).", "",
-              "| scenario | senders | GT vehicles in range | share of all in range | of those seen by anyone | "
-              "occlusion only |", "|---|---|---|---|---|---|"]
-    for kind in ("intersection", "parking", "multilane"):
-        for senders in (1, 2, 3):
-            m = motivation(kind, senders, args.stat_scenes, 3)
-            lines.append(f"| {kind} | {senders} | {m['gt']} | {100 * m['share']:.1f} % | "
-                         f"{100 * m['share_of_seen']:.1f} % | {100 * m['occluded']:.1f} % |")
+    lines += ["", f"Peak memory (ru_maxrss of the whole benchmark process): {peak_mb:.0f} MB (target <= 2048 MB)."]
+    if args.stat_scenes > 0:
+        lines += _motivation_lines(args.stat_scenes)
     curves = [points_vs_range(lidar, args.scenes) for lidar in ("vlp16", "hdl64")]
     isolated = {lidar: isolated_car(lidar) for lidar in ("vlp16", "hdl64")}
     lines += ["", "Points per vehicle vs distance from the agent (vehicles with >= 1 point; all three scenarios; "

@@ -259,3 +259,63 @@ def read_kitti_frame(root: str | Path, frame_id: str, classes: tuple[str, ...] |
     agent = AgentObservation(cav_id=0, pose=np.identity(4), points=points)
     gt = GroundTruth(boxes=boxes, ids=np.arange(len(boxes)), kinds=[k.lower() for k in kinds])
     return CoopFrame(scenario=SCENARIO, timestamp=frame_id, agents=[agent], gt=gt, camera=camera)
+
+
+# KITTI's calibration with the axes made exact: P2 of the 2011_09_26 drives, and the LiDAR 0.27 m
+# behind and 0.08 m above the camera (cam x = -velo y, cam y = -velo z, cam z = velo x).
+KITTI_P2 = np.array([[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791],
+                     [0.0, 0.0, 1.0, 0.002745884]])
+KITTI_VELO_TO_CAM = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27]])
+
+
+def _matrix_row(m: np.ndarray) -> str:
+    return " ".join(f"{v:.9e}" for v in np.asarray(m, dtype=np.float64).ravel())
+
+
+def _image_rect(corners: np.ndarray, projection: np.ndarray, size: tuple[int, int]) -> np.ndarray | None:
+    """The image rect x1 y1 x2 y2 of LiDAR-frame box corners (8, 3), or None when behind or outside."""
+    uvd = np.column_stack([corners, np.ones(len(corners))]) @ projection.T
+    if np.any(uvd[:, 2] < 0.5):
+        return None
+    uv = uvd[:, :2] / uvd[:, 2:]
+    x1, y1 = np.clip(uv.min(0), 0, size)
+    x2, y2 = np.clip(uv.max(0), 0, size)
+    return None if x2 - x1 < 1 or y2 - y1 < 1 else np.array([x1, y1, x2, y2])
+
+
+def write_kitti_sample(split_dir: str | Path, frame: CoopFrame, frame_id: str, min_points: int = 1) -> None:
+    """The receiver of ``frame`` as one KITTI object sample (velodyne, calib, label_2) in ``split_dir``.
+
+    Labels are what KITTI's annotators could label: vehicles in the camera image with at least
+    ``min_points`` receiver points; an unseen vehicle in the image becomes a ``DontCare`` rect, so a
+    detection on it is neither right nor wrong.  Points are written as they are (full 360 degrees).
+    """
+    from coff.geometry.boxes import box_corners
+
+    base = Path(split_dir)
+    for sub in ("velodyne", "calib", "label_2"):
+        (base / sub).mkdir(parents=True, exist_ok=True)
+    frame.receiver.points.astype(np.float32).tofile(base / "velodyne" / f"{frame_id}.bin")
+    identity = _matrix_row(np.identity(3))
+    p2, tr = _matrix_row(KITTI_P2), _matrix_row(KITTI_VELO_TO_CAM)
+    (base / "calib" / f"{frame_id}.txt").write_text(f"P0: {p2}\nP1: {p2}\nP2: {p2}\nP3: {p2}\nR0_rect: {identity}\n"
+                                                    f"Tr_velo_to_cam: {tr}\nTr_imu_to_velo: {tr}\n")
+    projection = KITTI_P2 @ np.vstack([KITTI_VELO_TO_CAM, [0, 0, 0, 1]])
+    boxes = frame.gt_in_receiver_frame()
+    seen = frame.gt.visibility.get(frame.receiver.cav_id, np.full(len(boxes), min_points))
+    kinds = frame.gt.kinds or ["car"] * len(boxes)
+    lines = []
+    for box, points, kind, corners in zip(boxes, seen, kinds, box_corners(boxes)):
+        rect = _image_rect(corners, projection, DEFAULT_IMAGE_SIZE)
+        if rect is None:
+            continue
+        if points < min_points:
+            lines.append(f"{DONT_CARE} -1 -1 -10 {rect[0]:.2f} {rect[1]:.2f} {rect[2]:.2f} {rect[3]:.2f} "
+                         "-1 -1 -1 -1000 -1000 -1000 -10")
+            continue
+        x, y, z, l, w, h, yaw = box
+        cam = KITTI_VELO_TO_CAM[:, :3] @ [x, y, z] + KITTI_VELO_TO_CAM[:, 3]
+        ry = float(wrap_angle(-yaw - math.pi / 2))
+        lines.append(f"{kind.capitalize()} 0.00 0 0.00 {rect[0]:.2f} {rect[1]:.2f} {rect[2]:.2f} {rect[3]:.2f} "
+                     f"{h:.6f} {w:.6f} {l:.6f} {cam[0]:.6f} {cam[1] + h / 2:.6f} {cam[2]:.6f} {ry:.6f}")
+    (base / "label_2" / f"{frame_id}.txt").write_text("".join(line + "\n" for line in lines))

@@ -2,9 +2,13 @@
 
 A vehicle's shape comes from its own seed (``shape_seed``), so building its mesh never shifts the
 layout's random stream, and the same scene gives the same cars whichever of them get meshed first.
+The seed picks one of ``SHAPE_VARIANTS`` bodies of its type, built once per process at its kind's
+middle size and scaled to the vehicle's own length, width and height: a parking lot has ~400 cars,
+and building each from scratch would cost more than ray casting the frame.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -12,7 +16,7 @@ import numpy as np
 from coff.geometry.conventions import wrap_angle
 from coff.sim.materials import PAINTS, material_code
 from coff.sim.mesh import Mesh
-from coff.sim.vehicles import sample_body, vehicle_mesh
+from coff.sim.vehicles import BODY_TYPES, sample_body, vehicle_mesh
 
 # Size ranges (metres) per vehicle kind: length, width, overall height.
 VEHICLE_SIZES = {
@@ -20,6 +24,7 @@ VEHICLE_SIZES = {
     "van": ((4.8, 6.0), (1.9, 2.1), (1.9, 2.6)),
     "truck": ((6.5, 10.0), (2.3, 2.6), (3.0, 3.8)),
 }
+SHAPE_VARIANTS = 24  # distinct bodies per body type
 PAINT_SHARES = (0.25, 0.45, 0.30)  # black, grey/silver/colours, white: world car-colour surveys
 
 
@@ -50,9 +55,10 @@ class Vehicle:
     def mesh(self) -> Mesh:
         """The vehicle's triangles in its own frame (x forward, z = 0 on the ground), owner = vid."""
         if self._mesh is None:
-            l, w, h = self.dims
-            rng = np.random.default_rng(self.shape_seed)
-            self._mesh = vehicle_mesh(self.body, l, w, h, rng, self.paint).with_owner(self.vid)
+            template = _template(self.body, self.kind, self.shape_seed % SHAPE_VARIANTS)
+            scale = self.dims / _middle_size(self.kind)
+            material = np.where(template.material == _TEMPLATE_PAINT, self.paint, template.material)
+            self._mesh = Mesh(template.vertices * scale, template.faces, material, self.vid)
         return self._mesh
 
     def state(self, t: float) -> tuple[float, float, float, float]:
@@ -66,6 +72,20 @@ class Vehicle:
         """(7,) world GT box at time ``t``; its bottom sits on the ground height ``ground_z``."""
         x, y, yaw, _ = self.state(t)
         return np.array([x, y, ground_z + self.dims[2] / 2, *self.dims, wrap_angle(yaw)])
+
+
+_TEMPLATE_PAINT = material_code("paint_grey")
+
+
+def _middle_size(kind: str) -> np.ndarray:
+    return np.array([(lo + hi) / 2 for lo, hi in VEHICLE_SIZES[kind]])
+
+
+@functools.lru_cache(maxsize=None)
+def _template(body: str, kind: str, variant: int) -> Mesh:
+    """Body ``variant`` of its type at the kind's middle size (grey paint, owner 0)."""
+    l, w, h = _middle_size(kind)
+    return vehicle_mesh(body, l, w, h, np.random.default_rng([variant, BODY_TYPES.index(body)]), _TEMPLATE_PAINT)
 
 
 def vehicles_mesh(vehicles: list[Vehicle], t: float, ground_z: np.ndarray | None = None) -> Mesh:

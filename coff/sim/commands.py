@@ -40,16 +40,28 @@ def add_commands(subparsers) -> None:
     p.add_argument("--max-distance", type=float, help="farthest sender from the receiver, m (default: 60)")
     p.add_argument("--config", type=Path, help="SimConfig YAML; flags that are given override its fields")
     p.add_argument("--out", type=Path, required=True, help="dataset root (ROOT/<split>/<scenario>/...)")
+    p.add_argument("--format", choices=("opv2v", "kitti"), default="opv2v",
+                   help="opv2v (default): every agent, OPV2V layout; kitti: the receiver only, as KITTI object "
+                        "samples (velodyne/calib/label_2 in OUT/<split>/, ids <scenario>_<timestamp>), labels "
+                        "in the camera image, for single-vehicle detectors")
     p.add_argument("--overwrite", action="store_true",
                    help="replace scenario folders that already exist (default: refuse, nothing is written)")
     p.set_defaults(func=run_simulate)
 
 
-def check_output(out: Path, configs: list[SimConfig], overwrite: bool) -> None:
+def _kitti_ids(cfg: SimConfig) -> list[str]:
+    return [f"{cfg.name}_{cfg.timestamp(f)}" for f in range(cfg.n_frames)]
+
+
+def check_output(out: Path, configs: list[SimConfig], overwrite: bool, kitti: bool = False) -> None:
     """Refuse, before anything is written, an ``--out`` that is a file or holds these scenarios already."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, expected a dataset folder")
-    existing = [out / c.split / c.name for c in configs if (out / c.split / c.name).exists()]
+    if kitti:
+        existing = [out / c.split / "velodyne" / f"{i}.bin" for c in configs for i in _kitti_ids(c)]
+    else:
+        existing = [out / c.split / c.name for c in configs]
+    existing = [p for p in existing if p.exists()]
     if existing and not overwrite:
         names = ", ".join(p.name for p in existing[:3]) + (f" and {len(existing) - 3} more" if len(existing) > 3 else "")
         raise ValueError(f"{len(existing)} of these scenarios already exist in {existing[0].parent} ({names}); "
@@ -75,6 +87,15 @@ def write_scenario(out: Path, cfg: SimConfig, bar) -> None:
     os.replace(split_dir / partial, split_dir / cfg.name)
 
 
+def write_kitti_scenario(out: Path, cfg: SimConfig, bar) -> None:
+    """The receiver's frames of one scenario as KITTI samples in ``out/<split>/``."""
+    from coff.data.kitti import write_kitti_sample
+
+    for frame, frame_id in zip(simulate_scenario(cfg), _kitti_ids(cfg)):
+        write_kitti_sample(out / cfg.split, frame, frame_id)
+        bar.update(1)
+
+
 def run_simulate(args: argparse.Namespace) -> int:
     """Simulate ``--scenarios`` scenarios and write them with the data package's OPV2V writer."""
     if args.scenarios < 1:
@@ -90,9 +111,10 @@ def run_simulate(args: argparse.Namespace) -> int:
                                                           args.max_distance if args.max_distance is not None else hi))
     kind = args.scenario or (base.scenario if args.config else "mix")
     configs = scenario_configs(base, kind, args.scenarios)
-    check_output(args.out, configs, args.overwrite)
+    kitti = args.format == "kitti"
+    check_output(args.out, configs, args.overwrite, kitti)
     with tqdm(total=sum(c.n_frames for c in configs), desc="simulate", unit="frame") as bar:
         for cfg in configs:
-            write_scenario(args.out, cfg, bar)
+            (write_kitti_scenario if kitti else write_scenario)(args.out, cfg, bar)
     print(f"wrote {len(configs)} scenario(s), {bar.n} frames, to {args.out / base.split}")
     return 0

@@ -5,8 +5,9 @@ Embree BVH is built once, plus the moving meshes (traffic, people) at the frame'
 velocity per triangle.  A sweep is cast sector by sector (``LidarModel.sweep_sectors``): each
 sector starts its rays where the sensor is when its columns fire, a return from a moving object is
 moved by the object's velocity times the sector's time offset (so it lies on the object where it is
-then, without rebuilding the BVH per sector), and every point is expressed in the sensor frame at
-the frame's time -- the motion skew of a real, uncorrected spinning LiDAR.
+then, without rebuilding the BVH per sector), and every point is expressed in the sensor frame of
+the moment it was measured -- the motion skew of a real, uncorrected spinning LiDAR (the recorded
+pose is the one at the frame's time, when the head faces forward).
 
 Per ray (docs/simulator.md has the figures each is set from):
 
@@ -138,9 +139,9 @@ def _level_yaw(T: np.ndarray) -> float:
 
 @dataclass
 class _Hits:
-    """Per ray of the (E, A) grid: world hit point, range, owner, material, cosine of incidence."""
+    """Per ray of the (E, A) grid: hit point, range, owner, material, cosine of incidence."""
 
-    world: np.ndarray  # (E, A, 3)
+    local: np.ndarray  # (E, A, 3) hit in the sensor frame at the time its column fired
     t: np.ndarray  # (E, A) range along the ray from where it started (inf: nothing)
     owner: np.ndarray
     material: np.ndarray
@@ -171,7 +172,7 @@ def _trace(world: World, grid: RayGrid, poses: list[np.ndarray], t0: float, excl
            pass_draws: np.ndarray | None) -> _Hits:
     """Cast every sector of the sweep; rays go on through transmitting surfaces."""
     E, A = grid.shape
-    hits = _Hits(np.zeros((E, A, 3)), np.full((E, A), np.inf), np.full((E, A), GROUND, dtype=np.int64),
+    hits = _Hits(np.full((E, A, 3), np.nan), np.full((E, A), np.inf), np.full((E, A), GROUND, dtype=np.int64),
                  np.zeros((E, A), dtype=np.int64), np.ones((E, A)))
     for s, pose in enumerate(poses):
         cols = np.flatnonzero(grid.sector == s)
@@ -211,7 +212,9 @@ def _trace(world: World, grid: RayGrid, poses: list[np.ndarray], t0: float, excl
         hits.material[view] = result[2].reshape(E, len(cols))
         hits.cos_incidence[view] = result[3].reshape(E, len(cols))
         with np.errstate(invalid="ignore"):
-            hits.world[view] = (pose[:3, 3] + d * result[0][:, None] + shift).reshape(E, len(cols), 3)
+            world_hit = pose[:3, 3] + d * result[0][:, None] + shift
+            # An uncorrected sweep: each return is measured from where the sensor is when it fires.
+            hits.local[view] = ((world_hit - pose[:3, 3]) @ pose[:3, :3]).reshape(E, len(cols), 3)
     return hits
 
 
@@ -293,9 +296,7 @@ def cast_scan(grid: RayGrid, world: World, T_world_sensor: np.ndarray, rng: np.r
     hits = _trace(world, grid, _sweep_poses(grid, pose, pose_at), t, exclude_owner,
                   None if draws is None else draws.passes)
     valid = np.isfinite(hits.t) & (hits.owner != (exclude_owner if exclude_owner is not None else -99))
-    inv = np.linalg.inv(pose)
-    with np.errstate(invalid="ignore"):
-        local = hits.world @ inv[:3, :3].T + inv[:3, 3]
+    local = hits.local
     r = np.linalg.norm(local, axis=-1)
     intensity = world.reflectivity[hits.material] * np.where(RETRO[hits.material], 1.0,
                                                               hits.cos_incidence ** lidar.incidence_exponent)

@@ -116,7 +116,14 @@ def _clean_tree(x: float, y: float, z: float, scale: float) -> Mesh:
 
 
 _ITEMS = ("pedestrian", "bicycle", "sign", "bollard", "bin", "bush", "hedge", "railing", "fence", "cyclist")
-_WEIGHTS = np.array([3.0, 1.5, 1.0, 1.5, 0.7, 1.5, 1.2, 0.8, 0.5, 1.0])
+_WEIGHTS = np.array([3.0, 2.0, 1.2, 1.5, 0.8, 2.5, 2.5, 1.0, 0.8, 1.0])
+MEAN_GAP = 4.0  # metres between items along a strip at clutter 1 (a busy city street)
+
+
+def _distance_to_segment(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.clip((points - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
 
 
 def _strip_clutter(rng, strip: Strip, terrain: Terrain, style: SceneStyle, taken: np.ndarray):
@@ -130,11 +137,14 @@ def _strip_clutter(rng, strip: Strip, terrain: Terrain, style: SceneStyle, taken
     while s < length:
         item = _ITEMS[int(rng.choice(len(_ITEMS), p=weights / weights.sum()))]
         side = float(rng.uniform(-0.5, 0.5)) * strip.width
-        x, y = p0 + s * u + side * n
         span = float(rng.uniform(3.0, 12.0)) if item in ("hedge", "railing", "fence") else 0.0
-        s += span + float(rng.exponential(10.0 / max(style.clutter, 1e-3)))
-        if len(taken) and np.min(np.hypot(taken[:, 0] - x, taken[:, 1] - y)) < 1.5 + span / 2:
-            continue
+        if span:  # lines run along the strip's edge
+            side = np.sign(side or 1.0) * 0.45 * strip.width
+        a = p0 + s * u + side * n
+        x, y = a + 0.5 * span * u
+        s += span + float(rng.exponential(MEAN_GAP / max(style.clutter, 1e-3)))
+        if len(taken) and _distance_to_segment(taken, a, a + span * u).min() < 1.2:
+            continue  # keep clear of the layout's trees and poles
         z = float(terrain.height(np.array(x), np.array(y)))
         heading = yaw + (np.pi if rng.random() < 0.5 else 0.0)
         if item in ("pedestrian", "cyclist"):
@@ -142,9 +152,8 @@ def _strip_clutter(rng, strip: Strip, terrain: Terrain, style: SceneStyle, taken
             speed = 0.0 if item == "pedestrian" and rng.random() < 0.4 else speed
             mesh = getattr(props, item)(rng, 0.0, 0.0, 0.0, 0.0)  # placed on the terrain per time
             walkers.append(Walker(mesh.with_owner(PERSON), float(x), float(y), heading, speed))
-        elif item in ("hedge", "railing", "fence"):
-            edge = p0 + s * u + np.sign(side or 1.0) * 0.45 * strip.width * n
-            a, b = edge - span * u, edge
+        elif span:
+            b = a + span * u
             static.append(props.hedge(rng, a, b, float(rng.uniform(0.8, 1.8)), float(rng.uniform(0.6, 1.2)), z)
                           if item == "hedge" else getattr(buildings, item)(rng, a, b, float(rng.uniform(0.9, 1.3)),
                                                                            base_z=z))

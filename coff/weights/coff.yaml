@@ -56,11 +56,16 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 100
+  val_every: 200
   val_frames: 24
   ckpt_every: 50
+  ckpt_minutes: 5.0
   log_every: 10
   num_workers: 0
+  point_drop: 0.15
+  intensity_jitter: 0.2
+  gt_sampling: 6
+  gt_bank_frames: 200
 fusion:
   s_mode: mean_l2
   t1: 0.15
@@ -76,4 +81,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff
-weights_sha256: 02412fd545b0c9c30ce7e52a271c9d8582ae78ff89aeededca9f761f15904614
+weights_sha256: 61fcfb803ff1d54461f2233d4cfb3cb9103962abf17b37af50c11424e70ae542

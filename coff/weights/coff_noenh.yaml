@@ -56,11 +56,16 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 100
+  val_every: 200
   val_frames: 24
   ckpt_every: 50
+  ckpt_minutes: 5.0
   log_every: 10
   num_workers: 0
+  point_drop: 0.15
+  intensity_jitter: 0.2
+  gt_sampling: 6
+  gt_bank_frames: 200
 fusion:
   s_mode: mean_l2
   t1: 0.15
@@ -76,4 +81,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff_noenh
-weights_sha256: 4648470ccf887165efc91b4dc0f312e75c351aad7e9a3ae5b065e609d5911eb5
+weights_sha256: 57baf557f3f3dba4a25da960b5a60a79291838c6d781a0fd78f86711c6f579f1

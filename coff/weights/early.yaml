@@ -56,11 +56,16 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 100
+  val_every: 200
   val_frames: 24
   ckpt_every: 50
+  ckpt_minutes: 5.0
   log_every: 10
   num_workers: 0
+  point_drop: 0.15
+  intensity_jitter: 0.2
+  gt_sampling: 6
+  gt_bank_frames: 200
 fusion:
   s_mode: mean_l2
   t1: 0.15
@@ -76,4 +81,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: early
-weights_sha256: ed1f46bc6f74ad6d0698c54ba197c0924e486540ebb4b893b986bdf0b522d301
+weights_sha256: b7ec4d8ec7970e951ee1b062ee8385481f1c051dd96c61999c72992a7364f78a

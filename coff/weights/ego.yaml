@@ -46,7 +46,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 500
+  steps: 1500
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -56,11 +56,16 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 100
+  val_every: 200
   val_frames: 24
   ckpt_every: 50
+  ckpt_minutes: 5.0
   log_every: 10
   num_workers: 0
+  point_drop: 0.15
+  intensity_jitter: 0.2
+  gt_sampling: 6
+  gt_bank_frames: 200
 fusion:
   s_mode: mean_l2
   t1: 0.15
@@ -76,4 +81,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: ego
-weights_sha256: 042e1a710af71acf55f1c225df71b161a9673051139cfc69512935937168a975
+weights_sha256: 4d1996295753ee56955bc90fb2ed0cdc792509e10dfb1deb1cf9426dfd6bc543

@@ -46,21 +46,26 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 1500
-  lr: 0.002
+  steps: 1000
+  lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
-  pct_start: 0.4
+  pct_start: 0.1
   grad_clip: 10.0
   seed: 0
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 100
+  val_every: 200
   val_frames: 24
   ckpt_every: 50
+  ckpt_minutes: 5.0
   log_every: 10
   num_workers: 0
+  point_drop: 0.15
+  intensity_jitter: 0.2
+  gt_sampling: 6
+  gt_bank_frames: 200
 fusion:
   s_mode: mean_l2
   t1: 0.15
@@ -76,4 +81,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: fcooper
-weights_sha256: e7e74eb3e804f88561e88a558275d7600365bd2415eb29de6d2a9837559275a4
+weights_sha256: f04d2cd543e93173686b683230f4fc1b4689650ba0b44f23c0625d61260724fe

@@ -62,7 +62,8 @@ def test_points_on_each_vehicle_lie_in_its_world_box(rendered, kind):
                 continue
             # Mirrors stick out of the box; a moving car is seen where it is when each column fires
             # (up to half a sweep, 0.05 s, from the frame time), as on a real spinning LiDAR.
-            margin = 0.3 + 0.05 * speed[vid]
+            # The agent moves during its sweep too: an uncorrected scan is skewed by its own motion.
+            margin = 0.3 + 0.05 * (speed[vid] + speed[agent.cav_id])
             inside = points_in_boxes(mine, boxes[vid][None], margin=margin)[0]
             assert inside.mean() >= 0.85, (kind, agent.cav_id, vid)  # mixed pixels at edges aside
             checked += 1
@@ -81,7 +82,8 @@ def test_vehicle_seen_by_two_agents_lands_in_the_same_world_box(rendered):
         box = frame.gt.boxes[gt_index[int(vid)]][None]
         for agent, scan in ((a, scans[0]), (b, scans[1])):
             world = transform_points(scan.points[scan.owner == vid], agent.pose)
-            assert points_in_boxes(world, box, margin=0.3 + 0.05 * speed[vid])[0].mean() >= 0.9
+            margin = 0.3 + 0.05 * (speed[vid] + speed[agent.cav_id])
+            assert points_in_boxes(world, box, margin=margin)[0].mean() >= 0.9
 
 
 @pytest.mark.parametrize("kind", SCENARIOS)
