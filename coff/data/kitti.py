@@ -30,6 +30,7 @@ import numpy as np
 
 from coff.data.errors import DataError
 from coff.data.types import AgentObservation, CameraView, CoopFrame, GroundTruth
+from coff.geometry.boxes import box_corners
 from coff.geometry.conventions import wrap_angle
 from coff.geometry.transforms import transform_points
 
@@ -290,8 +291,6 @@ def write_kitti_sample(split_dir: str | Path, frame: CoopFrame, frame_id: str, m
     ``min_points`` receiver points; an unseen vehicle in the image becomes a ``DontCare`` rect, so a
     detection on it is neither right nor wrong.  Points are written as they are (full 360 degrees).
     """
-    from coff.geometry.boxes import box_corners
-
     base = Path(split_dir)
     for sub in ("velodyne", "calib", "label_2"):
         (base / sub).mkdir(parents=True, exist_ok=True)

@@ -65,3 +65,10 @@ def material_code(name: str) -> int:
     if name not in MATERIAL:
         raise ValueError(f"unknown material {name!r}; known: {', '.join(MATERIAL)}")
     return MATERIAL[name]
+
+
+# The codes the mesh builders use, named once (data read from files goes through material_code).
+GLASS, TYRE, RIM, PLATE, LAMP, PLASTIC, INTERIOR = (MATERIAL[n] for n in (
+    "glass", "tyre", "rim", "plate", "lamp", "plastic", "interior"))
+FOLIAGE, BARK, POLE, SIGN, METAL, CONCRETE, CLOTHING, SKIN = (MATERIAL[n] for n in (
+    "foliage", "bark", "pole", "sign", "metal", "concrete", "clothing", "skin"))

@@ -18,20 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from coff.sim.materials import material_code
+from coff.sim.materials import BARK, CLOTHING, CONCRETE, FOLIAGE, LAMP, METAL, PLASTIC, POLE, SIGN, SKIN, TYRE
 from coff.sim.mesh import PERSON, STATIC, Mesh, box, cylinder, ellipsoid
 
-FOLIAGE = material_code("foliage")
-BARK = material_code("bark")
-POLE = material_code("pole")
-SIGN = material_code("sign")
-METAL = material_code("metal")
-LAMP = material_code("lamp")
-CLOTHING = material_code("clothing")
-SKIN = material_code("skin")
-TYRE = material_code("tyre")
-PLASTIC = material_code("plastic")
-CONCRETE = material_code("concrete")
 
 LEAF_SIZE = (0.2, 0.5)  # edge length of a leaf-clump triangle, metres
 CANOPY_MIN_HEIGHT = 2.4  # canopy bottom above the ground: trees overhang parked cars

@@ -36,11 +36,9 @@ from coff.sim.lidar import LidarModel
 from coff.sim.materials import DROP, REFLECTIVITY, RETRO, TRANSMIT
 from coff.sim.mesh import GROUND, PERSON, STATIC, Mesh
 
-NO_HIT = GROUND  # owner of returns from the terrain (kept for readers of older code)
 MAX_PASSES = 4  # surfaces one ray may pass through (glass in, glass out, a fence) before giving up
 EDGE_JUMP = 0.5  # metres between neighbouring returns that mark a depth edge
-__all__ = ["MeshScene", "World", "RayGrid", "Scan", "cast_ranges", "cast_scan", "STATIC", "GROUND", "PERSON",
-           "NO_HIT"]
+__all__ = ["MeshScene", "World", "RayGrid", "Scan", "cast_ranges", "cast_scan", "STATIC", "GROUND", "PERSON"]
 
 
 class MeshScene:
@@ -295,7 +293,9 @@ def cast_scan(grid: RayGrid, world: World, T_world_sensor: np.ndarray, rng: np.r
     draws = _Draws.draw(rng, grid.shape) if noise else None
     hits = _trace(world, grid, _sweep_poses(grid, pose, pose_at), t, exclude_owner,
                   None if draws is None else draws.passes)
-    valid = np.isfinite(hits.t) & (hits.owner != (exclude_owner if exclude_owner is not None else -99))
+    valid = np.isfinite(hits.t)
+    if exclude_owner is not None:  # the agent's own body shadows the rays that meet it
+        valid &= hits.owner != exclude_owner
     local = hits.local
     r = np.linalg.norm(local, axis=-1)
     intensity = world.reflectivity[hits.material] * np.where(RETRO[hits.material], 1.0,

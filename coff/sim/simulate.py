@@ -169,10 +169,8 @@ class Simulation:
     sender_grid: RayGrid
 
 
-def _unit_grid(model: LidarModel, style: SceneStyle, keep_dropout: bool) -> RayGrid:
+def _unit_grid(model: LidarModel, style: SceneStyle) -> RayGrid:
     unit = style.lidar(model)
-    if keep_dropout:  # an explicit --dropout wins over the style's draw
-        unit = dataclasses.replace(unit, dropout=model.dropout)
     offsets = None if style.elevation_offsets_deg is None else np.resize(style.elevation_offsets_deg, model.n_beams)
     return RayGrid(unit, offsets)
 
@@ -181,14 +179,16 @@ def prepare(cfg: SimConfig, scene: Scene | None = None) -> Simulation:
     """Dress ``cfg``'s layout (or ``scene``) and build its meshes and rays."""
     scene = build_scenario(cfg) if scene is None else scene
     style = sample_style(cfg.rng(3), cfg.lidar_model.n_beams, cfg.world == "realistic")
+    if cfg.dropout is not None:  # an explicit --dropout wins over the style's draw (None: the model's)
+        style = dataclasses.replace(style, dropout=None)
     dressing = dress(cfg.rng(2), scene.roads, scene.static, scene.strips, scene.parked, style,
                      lot=scene.kind == "parking")
     # One reach for every LiDAR: which movers are meshed must not depend on the senders' model, or
     # ties between touching triangles could go another way in the receiver's scan.
     world = make_world(dressing, scene.traffic, style, scene.agents, MOVER_REACH)
-    grid = _unit_grid(cfg.lidar_model, style, cfg.dropout is not None)
+    grid = _unit_grid(cfg.lidar_model, style)
     sender_grid = grid if cfg.sender_lidar_model is cfg.lidar_model else \
-        _unit_grid(cfg.sender_lidar_model, style, cfg.dropout is not None)
+        _unit_grid(cfg.sender_lidar_model, style)
     return Simulation(cfg, scene, style, dressing.terrain, world, grid, sender_grid)
 
 

@@ -19,19 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coff.sim.materials import material_code
+from coff.sim.materials import GLASS, INTERIOR, LAMP, PLASTIC, PLATE, RIM, TYRE
 from coff.sim.mesh import Mesh, box, cylinder
 
 BODY_TYPES = ("sedan", "hatchback", "wagon", "suv", "van", "truck")
 KIND_BODIES = {"car": ("sedan", "hatchback", "wagon", "suv"), "van": ("van",), "truck": ("truck",)}
-
-GLASS = material_code("glass")
-TYRE = material_code("tyre")
-RIM = material_code("rim")
-PLASTIC = material_code("plastic")
-LAMP = material_code("lamp")
-PLATE = material_code("plate")
-INTERIOR = material_code("interior")
 
 _INSET = 0.05  # m between the nominal ends and the body's end faces: the bumpers fill it
 _ARCH_REACH = 1.2  # the arch's half-length over a wheel, in wheel radii

@@ -15,12 +15,12 @@ import numpy as np
 from coff.sim import buildings, props
 from coff.sim.actors import StaticBuilder, Vehicle, movers_velocity, vehicles_mesh
 from coff.sim.materials import material_code
-from coff.sim.mesh import PERSON, STATIC, Mesh, box, cylinder, ellipsoid
+from coff.sim.mesh import GROUND, PERSON, Mesh, box, cylinder, ellipsoid
 from coff.sim.raycast import World
 from coff.sim.style import SceneStyle
 from coff.sim.terrain import Road, Terrain
 
-MARGIN = 60.0  # terrain beyond the roads' ends (m)
+TERRAIN_MARGIN = 20.0  # terrain beyond the roads' ends and the buildings (m)
 
 
 @dataclass
@@ -81,7 +81,8 @@ def _extent(roads: list[Road], builder: StaticBuilder) -> tuple[tuple[float, flo
     for x0, y0, x1, y1, _ in builder.buildings:
         xs += [x0, x1]
         ys += [y0, y1]
-    return (min(xs) - 5, max(xs) + 5), (min(ys) - 5, max(ys) + 5)
+    m = TERRAIN_MARGIN
+    return (min(xs) - m, max(xs) + m), (min(ys) - m, max(ys) + m)
 
 
 def _occluders(rng, builder: StaticBuilder, terrain: Terrain, realistic: bool) -> list[Mesh]:
@@ -127,7 +128,7 @@ def _distance_to_segment(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np
 
 
 def _strip_clutter(rng, strip: Strip, terrain: Terrain, style: SceneStyle, taken: np.ndarray):
-    """Items along one strip, skipping spots within 1.5 m of a tree or pole; (static parts, walkers)."""
+    """Items along one strip, keeping 1.2 m from every tree and pole; (static parts, walkers)."""
     p0, u, length = strip.frame()
     n = np.array([-u[1], u[0]])
     yaw = float(np.arctan2(u[1], u[0]))
@@ -171,12 +172,10 @@ def dress(rng: np.random.Generator, roads: list[Road], builder: StaticBuilder, s
     """Terrain, occluders, parked vehicles and (realistic style) clutter of one scene."""
     terrain = terrain_for(roads, style, lot)
     x_range, y_range = _extent(roads, builder)
-    x_range, y_range = (x_range[0] - MARGIN / 4, x_range[1] + MARGIN / 4), (y_range[0] - MARGIN / 4,
-                                                                             y_range[1] + MARGIN / 4)
     parts = [terrain.mesh(x_range, y_range, cell=1.0) if style.realistic else
              box((x_range[1] - x_range[0], y_range[1] - y_range[0], 1.0),
                  ((x_range[0] + x_range[1]) / 2, (y_range[0] + y_range[1]) / 2, -0.5),
-                 material=material_code("asphalt"), owner=-2)]
+                 material=material_code("asphalt"), owner=GROUND)]
     parts += _occluders(rng, builder, terrain, style.realistic)
     parts.append(vehicles_mesh(parked, 0.0, ground_z(terrain, parked, 0.0)))
     walkers: list[Walker] = []
@@ -216,4 +215,4 @@ def make_world(dressing: Dressing, traffic: list[Vehicle], style: SceneStyle, ag
     return World(static=dressing.static, moving=moving, reflectivity=style.reflectivity)
 
 
-__all__ = ["Strip", "Walker", "Dressing", "dress", "make_world", "ground_z", "terrain_for", "STATIC"]
+__all__ = ["Strip", "Walker", "Dressing", "dress", "make_world", "ground_z", "terrain_for"]
