@@ -20,8 +20,10 @@ from coff.fusion.maxout import masked_max
 
 @torch.no_grad()
 def similarity(receiver: Tensor, sender: Tensor, mask: Tensor, s_mode: str) -> Tensor:
-    """S of one sender over its overlap: (1,) for "mean_l2", (C,) for "per_channel".
+    """S of one sender over its overlap: (1,) for "relative" and "mean_l2", (C,) for "per_channel".
 
+    relative: mean over the overlap cells of ||F1 - F2|| / (||F1|| + ||F2||) (0 where both maps are
+    empty), which lies in [0, 1] and does not change when a network scales its features.
     mean_l2: mean over the A_o overlap cells of ||F1(cell) - F2(cell)||_2 (vector over channels).
     per_channel: ||F1_c - F2_c||_2 over the overlap cells, divided by A_o (the paper's W·H).
     No gradient: S only selects a weight (docs/fusion.md, "Training").
@@ -31,11 +33,26 @@ def similarity(receiver: Tensor, sender: Tensor, mask: Tensor, s_mode: str) -> T
         raise ValueError("similarity: empty overlap")
     cells = mask.reshape(-1).nonzero().squeeze(1)  # (A_o,) flat indices; index_select beats a 2-D bool index
     diff = (receiver - sender).reshape(receiver.shape[0], -1).index_select(1, cells)  # (C, A_o)
+    if s_mode == "relative":
+        return relative_difference(receiver.reshape(receiver.shape[0], -1).index_select(1, cells), diff)
     if s_mode == "mean_l2":
         return diff.square().sum(dim=0).sqrt().mean().reshape(1)  # (1,); faster than a dim-0 vector_norm
     if s_mode == "per_channel":
         return torch.linalg.vector_norm(diff, dim=1) / overlap_cells  # (C,)
     raise ValueError(f"unknown s_mode {s_mode!r}")
+
+
+def relative_difference(f1: Tensor, diff: Tensor) -> Tensor:
+    """(1,) mean over the overlap cells (columns) of ||F1 - F2|| / (||F1|| + ||F2||), 0 where both are 0.
+
+    ``f1`` and ``diff`` = F1 - F2 are (C, A_o).  Like the paper's ||F1 - F2|| / (W·H), the sum runs over
+    every overlap cell, so S is the share of the overlap where the sender's view differs from the
+    receiver's, each cell counted by how much it differs (1: only one map sees something there).
+    """
+    distance = diff.square().sum(dim=0).sqrt()
+    scale = f1.square().sum(dim=0).sqrt() + (f1 - diff).square().sum(dim=0).sqrt()
+    per_cell = torch.where(scale > 0, distance / scale.clamp_min(torch.finfo(f1.dtype).tiny), 0.0)
+    return per_cell.mean().reshape(1)
 
 
 def enhancement_x(s: Tensor, overlap_fraction: float, cfg: FusionConfig) -> Tensor:

@@ -9,7 +9,7 @@ import yaml
 
 from coff.data.errors import DataError, build_dataclass
 
-S_MODES = ("per_channel", "mean_l2")
+S_MODES = ("relative", "mean_l2", "per_channel")
 ALIGNMENTS = ("features", "points")
 RESAMPLING = ("bilinear", "nearest")
 

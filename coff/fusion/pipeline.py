@@ -6,6 +6,7 @@
     fcooper     element-wise max of the receiver map and the warped sender maps
     coff_noenh  CoFF with Y = 1 (sender enhancement X only)
     coff        CoFF, F = {F3 ∪ max(F1, F2·X)}·Y
+    attfuse     OPV2V's attentive fusion: per-cell attention, the receiver's cell as the query
 
 Sender selection: senders farther than ``cfg.comm_range_m`` are dropped, then only the
 ``cfg.max_senders`` nearest (xy distance between LiDAR positions) are kept; the kept senders keep
@@ -20,6 +21,7 @@ import torch
 from torch import Tensor
 
 from coff.data.types import AgentObservation, CoopFrame, Detections
+from coff.fusion.attfuse import AttFuseFusion
 from coff.fusion.base import FeatureFusion, FusionInfo
 from coff.fusion.coff import CoFFFusion
 from coff.fusion.config import FusionConfig
@@ -33,15 +35,15 @@ from coff.geometry.transforms import sender_to_receiver, transform_points
 from coff.model.device import resolve_device
 from coff.model.detector import load_detector
 
-METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff")
-MAP_METHODS = ("ego", "fcooper", "coff_noenh", "coff")  # fuse already-encoded maps
-TRAINABLE_METHODS = ("ego", "early", "fcooper", "coff_noenh", "coff")  # produce one fused map
+METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff", "attfuse")
+MAP_METHODS = ("ego", "fcooper", "coff_noenh", "coff", "attfuse")  # fuse already-encoded maps
+TRAINABLE_METHODS = ("ego", "early", "fcooper", "coff_noenh", "coff", "attfuse")  # produce one fused map
 
 
 # Each method's shipped weights (coff/weights/<name>), trained with that fusion in the loop; late
 # fusion runs the ego detector on every agent.
 METHOD_WEIGHTS = {"ego": "ego", "late": "ego", "early": "early", "fcooper": "fcooper",
-                  "coff_noenh": "coff_noenh", "coff": "coff"}
+                  "coff_noenh": "coff_noenh", "coff": "coff", "attfuse": "attfuse"}
 
 
 def trained_alignment(weights) -> str:
@@ -63,6 +65,8 @@ def build_fusion(method: str, cfg: FusionConfig) -> FeatureFusion:
         return EgoFusion()
     if method == "fcooper":
         return FCooperFusion()
+    if method == "attfuse":
+        return AttFuseFusion()
     return CoFFFusion(cfg, enhance=(method == "coff"))
 
 
@@ -152,7 +156,7 @@ def fuse_frame_with_info(detector, frame: CoopFrame, method: str,
 
 
 def fuse_frame(detector, frame: CoopFrame, method: str, cfg: FusionConfig) -> Tensor:
-    """The fused (C, H, W) map of one frame for 'ego', 'early', 'fcooper', 'coff_noenh', 'coff'."""
+    """The fused (C, H, W) map of one frame for any of TRAINABLE_METHODS."""
     return fuse_frame_with_info(detector, frame, method, cfg)[0]
 
 

@@ -130,6 +130,11 @@ class TrainConfig:
     intensity_jitter: float = 0.0  # sigma of the log intensity gain (per agent) and noise (per point: sigma/2)
     gt_sampling: int = 0  # objects pasted per frame by GT sampling (SECOND copy-paste)
     gt_bank_frames: int = 200  # training frames, evenly spaced over the set, the GT-sampling bank is cut from
+    cache_gb: float = 0.0  # keep read frames in memory up to this many GB of points (0: read every time)
+    # records, written by the loop into the run's config.yaml: what the run started from, and the
+    # optimiser steps of its whole history (the init's total plus this run's), so budgets compare
+    init: str | None = None
+    total_steps: int | None = None
 
     def __post_init__(self):
         if self.schedule not in ("onecycle", "cosine"):
@@ -156,6 +161,8 @@ class TrainConfig:
         if not (math.isfinite(self.intensity_jitter) and self.intensity_jitter >= 0):
             raise ValueError(f"TrainConfig.intensity_jitter must be a finite number >= 0 (0: off), "
                              f"got {self.intensity_jitter!r}")
+        if not (math.isfinite(self.cache_gb) and self.cache_gb >= 0):
+            raise ValueError(f"TrainConfig.cache_gb must be a finite number >= 0 (0: no cache), got {self.cache_gb!r}")
         if not (math.isfinite(self.ckpt_minutes) and self.ckpt_minutes >= 0):
             raise ValueError(f"TrainConfig.ckpt_minutes must be a finite number >= 0 (0: no wall-time "
                              f"checkpoints), got {self.ckpt_minutes!r}")

@@ -96,6 +96,29 @@ def load_weights(path: str | Path, model: nn.Module) -> None:
     load_tensors(model, tensors, file)
 
 
+def recorded_steps(path: str | Path | None) -> int:
+    """Optimiser steps behind some weights: their ``train.total_steps`` (else ``train.steps``), 0 if unknown."""
+    if path is None:
+        return 0
+    from coff.model.detector import resolve_weights
+
+    import yaml
+
+    config = resolve_weights(path)[1]
+    if not config.is_file():
+        return 0
+    train = (yaml.safe_load(config.read_text()) or {}).get("train") or {}
+    return int(train.get("total_steps") or train.get("steps") or 0)
+
+
+def with_history(train_cfg: TrainConfig, init: str | Path | None, steps: int) -> TrainConfig:
+    """``train_cfg`` with the run's history recorded: ``init`` and the total steps since scratch."""
+    import dataclasses
+
+    name = None if init is None else str(init)
+    return dataclasses.replace(train_cfg, init=name, total_steps=recorded_steps(init) + steps)
+
+
 def rng_state() -> dict:
     return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}

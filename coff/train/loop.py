@@ -30,20 +30,19 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from coff.data.types import CoopFrame
+from coff.fusion.pipeline import TRAINABLE_METHODS, fuse_frame
 from coff.model.config import ModelConfig, TrainConfig
 from coff.model.detector import CooperativeDetector
 from coff.model.device import resolve_device
 from coff.train import checkpoint as ckpt
-from coff.train.dataset import Realism, TrainFrames, collate_frames, epoch_batches, training_boxes
+from coff.train.dataset import Realism, TrainFrames, cached, collate_frames, epoch_batches, training_boxes
 from coff.train.distributed import DistInfo, barrier, broadcast_buffers, init_from_env
 
-TRAINABLE_FUSIONS = ("ego", "early", "fcooper", "coff", "coff_noenh")
+TRAINABLE_FUSIONS = TRAINABLE_METHODS
 
 
 def fused_map(detector: CooperativeDetector, frame: CoopFrame, fusion: str, fusion_cfg) -> Tensor:
     """(C, H, W) map the head sees for one frame under ``fusion`` (differentiable)."""
-    from coff.fusion.pipeline import fuse_frame
-
     return fuse_frame(detector, frame, fusion, fusion_cfg)
 
 
@@ -181,6 +180,9 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
             objective, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(detector.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
 
+    train_frames = cached(train_frames, train_cfg.cache_gb)
+    if val_frames and train_cfg.cache_gb:
+        val_frames = cached(val_frames, train_cfg.cache_gb)
     data = TrainFrames(train_frames, train_cfg.seed, train_cfg.augment, Realism.of(train_cfg))
     if train_cfg.augment and train_cfg.gt_sampling > 0:
         data.object_bank()  # cut here, once: DataLoader workers fork with it instead of each cutting one
@@ -188,6 +190,7 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
                                              info.rank, info.world_size)
     steps_per_epoch = len(batches_of(0))
     total = train_cfg.steps or train_cfg.epochs * steps_per_epoch
+    train_cfg = ckpt.with_history(train_cfg, init, total)
     scheduler = make_scheduler(optimizer, train_cfg, total)
 
     step, saved_step = 0, None  # saved_step: the step of the checkpoint on disk (None: none yet)
@@ -220,6 +223,8 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
     last_save_time = _clock()
     phase, buffers, rng = "between", None, ckpt.rng_state()  # phase: what an exception would interrupt
     stop = _StopSignals()
+    if step == 0 and val_frames and train_cfg.val_every and info.is_main:  # where the curve starts
+        validate_into(out_dir, detector, val_frames, step, fusion, fusion_cfg, train_cfg, bar, show)
     try:
         with stop:
             while step < end:
@@ -250,11 +255,7 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
                             "grad_norm": float(grad_norm), "time_s": round(time.time() - started, 2),
                             **{k: float(v.detach()) for k, v in losses.items()}})
                     if val_frames and train_cfg.val_every and step % train_cfg.val_every == 0 and info.is_main:
-                        subset = [val_frames[i] for i in range(min(train_cfg.val_frames, len(val_frames)))]
-                        row = validate(detector, subset, fusion, fusion_cfg, train_cfg.min_points, progress=show)
-                        ckpt.append_metrics(out_dir, _finite({"step": step, **row}))
-                        if show:
-                            bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items()))
+                        validate_into(out_dir, detector, val_frames, step, fusion, fusion_cfg, train_cfg, bar, show)
                     now = _clock()
                     late = bool(train_cfg.ckpt_minutes) and now - last_save_time >= 60 * train_cfg.ckpt_minutes
                     late, stopping = _agree([late, stop.requested is not None], info, device)
@@ -283,6 +284,16 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
         bar.close()
     result.step, result.detector = step, detector
     return result
+
+
+def validate_into(out_dir: Path, detector, val_frames, step: int, fusion: str, fusion_cfg, train_cfg: TrainConfig,
+                  bar, show: bool) -> None:
+    """Validate on the first ``train_cfg.val_frames`` frames and append the row to metrics.jsonl."""
+    subset = [val_frames[i] for i in range(min(train_cfg.val_frames, len(val_frames)))]
+    row = validate(detector, subset, fusion, fusion_cfg, train_cfg.min_points, progress=show)
+    ckpt.append_metrics(out_dir, _finite({"step": step, **row}))
+    if show:
+        bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items()))
 
 
 def _stopped_by(signal_name: str | None) -> str:
@@ -329,29 +340,28 @@ def _save(out_dir, detector, model_cfg, train_cfg, optimizer, scheduler, step, i
 
 @torch.no_grad()
 def validate(detector: CooperativeDetector, frames: Sequence[CoopFrame], fusion: str, fusion_cfg,
-             min_points: int = 1, score_threshold: float = 0.3, iou: float = 0.5,
+             min_points: int = 1, score_threshold: float = 0.5, iou: float = 0.5,
              progress: bool = False) -> dict[str, float]:
-    """Mean validation loss and a cheap proxy of detection quality (not AP).
+    """Mean validation loss and AP@``iou`` (BEV) of the detector under ``fusion``.
 
-    ``val_recall50``: share of learnable GT boxes matched by a detection (score >= 0.3, BEV
-    IoU >= 0.5); ``val_precision50``: share of those detections that match a GT box.
+    Every method is scored against the same GT, the boxes seen by any agent (the cooperative rule,
+    ego included), so the curves of different methods compare.  ``val_ap50`` is the all-point AP
+    of coff.eval.metrics; ``val_precision50`` / ``val_recall50`` are taken at ``score_threshold``.
     """
-    from coff.geometry.iou import bev_iou
+    from coff.eval.metrics import FrameEval, evaluate  # a sibling stage: train scores as eval does
 
     was_training = detector.training
     detector.eval()
-    losses, matched_gt, n_gt, matched_det, n_det = [], 0, 0, 0, 0
+    losses, scored = [], []
     for frame in tqdm(frames, desc="validate", unit="frame", leave=False, disable=not progress):
-        gt = training_boxes(frame, detector.cfg.grid, fusion, min_points)
+        gt = training_boxes(frame, detector.cfg.grid, "fcooper", min_points)
         out = detector.head(fused_map(detector, frame, fusion, fusion_cfg)[None])
         losses.append(float(detector.loss(out, [torch.from_numpy(gt)])["total"]))
-        det = detector.decode(out, score_threshold=score_threshold)[0]
-        n_gt, n_det = n_gt + len(gt), n_det + len(det)
-        if len(gt) and len(det):
-            overlap = bev_iou(det.boxes, gt.astype(np.float64)) >= iou  # (N, M)
-            matched_gt += int(overlap.any(axis=0).sum())
-            matched_det += int(overlap.any(axis=1).sum())
+        det = detector.decode(out, score_threshold=0.1, nms_iou=fusion_cfg.nms_iou,
+                              max_boxes=fusion_cfg.max_boxes)[0]
+        scored.append(FrameEval.from_detections(det, gt))
     detector.train(was_training)
+    summary = evaluate(scored, iou_threshold=iou, score_threshold=score_threshold)["all"] if scored else {}
     return {"val_loss": float(np.mean(losses)) if losses else math.nan,
-            "val_recall50": matched_gt / n_gt if n_gt else math.nan,
-            "val_precision50": matched_det / n_det if n_det else math.nan}
+            "val_ap50": summary.get("ap", math.nan), "val_precision50": summary.get("precision", math.nan),
+            "val_recall50": summary.get("recall", math.nan)}

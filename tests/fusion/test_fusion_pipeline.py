@@ -154,7 +154,7 @@ def test_detect_frame_all_methods(detector):
         assert len(dets) <= FusionConfig().max_boxes
         assert GRID.contains(dets.boxes[:, :2]).all()
         assert np.all(np.diff(dets.scores) <= 0)  # sorted by score after NMS
-        assert len(infos) == (2 if method in ("fcooper", "coff", "coff_noenh") else 0)
+        assert len(infos) == (2 if method in ("fcooper", "coff", "coff_noenh", "attfuse") else 0)
     with pytest.raises(ValueError, match="unknown"):
         detect_frame(detector, frame, "mystery", FusionConfig())
     with pytest.raises(ValueError):

@@ -200,3 +200,28 @@ def test_warp_and_coff_on_device_match_cpu(device):
     assert out.device.type == device
     assert torch.allclose(out.cpu(), cpu, atol=1e-5)
     assert infos[0].overlap_cells == cpu_infos[0].overlap_cells > 0
+
+
+def test_relative_s_known_answer_and_scale_free():
+    # three overlap cells, C = 2: identical vectors (0), only the receiver sees something (1),
+    # both empty (0), and a fourth cell outside the overlap that must not count
+    receiver = torch.tensor([[[1.0, 2.0, 0.0, 9.0]], [[1.0, 0.0, 0.0, 9.0]]])  # (2, 1, 4)
+    sender = torch.tensor([[[1.0, 0.0, 0.0, 0.0]], [[1.0, 0.0, 0.0, 0.0]]])
+    mask = torch.tensor([[True, True, True, False]])
+    s = similarity(receiver, sender, mask, "relative")
+    assert s.shape == (1,) and math.isclose(float(s), 1 / 3, rel_tol=1e-6)
+    for scale in (1e-3, 7.0):
+        assert math.isclose(float(similarity(receiver * scale, sender * scale, mask, "relative")), 1 / 3, rel_tol=1e-5)
+
+
+def test_relative_s_lies_in_unit_interval_and_picks_the_paper_branches():
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(20):
+        a = torch.relu(torch.randn((8, 6, 6), generator=gen))
+        b = torch.relu(torch.randn((8, 6, 6), generator=gen))
+        mask = torch.rand((6, 6), generator=gen) > 0.2
+        assert 0.0 <= float(similarity(a, b, mask, "relative")) <= 1.0
+    cfg = FusionConfig(s_mode="relative")
+    assert math.isclose(float(enhancement_x(torch.tensor([0.1]), 0.5, cfg)), 0.1 / 0.5 + 1.2, rel_tol=1e-6)
+    assert math.isclose(float(enhancement_x(torch.tensor([0.2]), 0.5, cfg)), 0.2 / 0.5 + 1.5, rel_tol=1e-6)
+    assert math.isclose(float(enhancement_x(torch.tensor([0.6]), 0.5, cfg)), cfg.x_max, rel_tol=1e-6)

@@ -3,10 +3,12 @@ import dataclasses
 import json
 
 import torch
+import yaml
 
 from coff.model.config import TrainConfig
 from coff.model.detector import load_detector
 from coff.train import checkpoint as ckpt
+from coff.train.dataset import cached
 from coff.train.loop import train
 from coff.train.synthetic import synthetic_frames, tiny_model_config
 
@@ -35,7 +37,8 @@ def test_straight_run_equals_half_run_plus_resume(tmp_path):
     rows = ckpt.read_metrics(tmp_path / "b")
     train_steps = [r["step"] for r in rows if "total" in r]
     assert train_steps == [1, 2, 3, 4, 5, 6]  # the stale step-5 row was dropped on resume
-    assert [r["step"] for r in rows if "val_loss" in r] == [3, 6]
+    assert [r["step"] for r in rows if "val_loss" in r] == [0, 3, 6]  # step 0: where the curve starts
+    assert all("val_ap50" in r for r in rows if "val_loss" in r)
     for name in (ckpt.MODEL_FILE, ckpt.CONFIG_FILE, ckpt.STATE_FILE, ckpt.METRICS_FILE):
         assert (tmp_path / "b" / name).is_file()
     loaded = load_detector(tmp_path / "b")
@@ -57,3 +60,25 @@ def test_loss_decreases_and_init_from_other_weights(tmp_path):
     w0, w1 = run.detector.state_dict(), tuned.detector.state_dict()
     assert torch.allclose(w0["anchor_head.conv_cls.weight"], w1["anchor_head.conv_cls.weight"], atol=1e-6)
     assert json.loads((tmp_path / "ft" / ckpt.METRICS_FILE).read_text().splitlines()[0])["step"] == 1
+    # the history is recorded: what the run started from and its steps counted from scratch (30 + 1)
+    recorded = yaml.safe_load((tmp_path / "ft" / ckpt.CONFIG_FILE).read_text())["train"]
+    assert recorded["init"] == str(tmp_path / "ego") and recorded["total_steps"] == 31
+    assert yaml.safe_load((tmp_path / "ego" / ckpt.CONFIG_FILE).read_text())["train"]["total_steps"] == 30
+    assert ckpt.recorded_steps(tmp_path / "ft") == 31
+
+
+def test_frame_cache_serves_the_frames_read_and_keeps_to_its_budget():
+    reads = []
+
+    class Counting(list):
+        def __getitem__(self, i):
+            reads.append(i)
+            return list.__getitem__(self, i)
+
+    frames = Counting(FRAMES)
+    one = sum(a.points.nbytes for a in FRAMES[0].agents)
+    cache = cached(frames, max_gb=2.5 * one / 1e9)  # room for two frames of this size
+    assert [cache[i] is FRAMES[i] for i in (0, 1, 0, 1)] == [True] * 4 and reads == [0, 1]
+    cache[2], cache[2]
+    assert reads.count(2) == 2 and cache.held <= cache.budget  # over budget: read every time
+    assert cached(frames, 0) is frames

@@ -1,0 +1,46 @@
+"""AttFuse (OPV2V's attentive fusion, Xu et al. ICRA 2022): per-cell attention across the agents.
+
+In every cell the receiver's 128-channel vector is the query; the keys and values are the vectors of
+the receiver and of each sender that covers the cell.  Scaled dot-product attention, no learned
+projection (as OpenCOOD's ``AttFusion``): the network learns to produce features that attend well,
+trained in the loop like F-Cooper and CoFF.
+
+    w_k(cell) = softmax_k( <F_0, F_k> / sqrt(C) )  over the receiver (k = 0) and the senders that see the cell
+    F(cell)   = sum_k w_k F_k
+
+A cell that no sender covers keeps the receiver's vector (its softmax has one term).  OpenCOOD
+lets every agent query and keeps the receiver's row; only that row reaches the head, so the
+receiver-as-query form computes the same map at a (K+1)-th of the cost.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from coff.fusion.base import FeatureFusion, FusionInfo, check_fusion_inputs, overlap_info
+
+
+def attention_fuse(receiver: Tensor, senders: Tensor, masks: Tensor) -> Tensor:
+    """(C, H, W) receiver, (K, C, H, W) senders, (K, H, W) bool masks -> (C, H, W) fused map."""
+    agents = torch.cat([receiver[None], senders], dim=0)  # (1 + K, C, H, W)
+    scores = (agents * receiver[None]).sum(dim=1) / math.sqrt(receiver.shape[0])  # (1 + K, H, W)
+    valid = torch.cat([torch.ones_like(masks[:1]), masks], dim=0)  # the receiver always attends to itself
+    weights = torch.softmax(scores.masked_fill(~valid, float("-inf")), dim=0)  # (1 + K, H, W)
+    return (weights[:, None] * agents).sum(dim=0)
+
+
+class AttFuseFusion(FeatureFusion):
+    """AttFuse: per-cell scaled dot-product attention, the receiver's cell as the query."""
+
+    name = "attfuse"
+
+    def fuse_with_info(self, receiver: Tensor, senders: Sequence[Tensor],
+                       masks: Sequence[Tensor]) -> tuple[Tensor, list[FusionInfo]]:
+        check_fusion_inputs(receiver, senders, masks)
+        infos = [overlap_info(m) for m in masks]
+        if not senders:
+            return receiver, infos
+        return attention_fuse(receiver, torch.stack(list(senders)), torch.stack(list(masks)).bool()), infos

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# One network for every method (issue #19; docs/training.md): each method fine-tuned from the same
+# shared start with coff/configs/unified.yaml, the same data, steps, seed and schedule, in two chains
+# (one torch thread each, one per core).  Resumable: rerun with the same arguments to continue.
+# usage: scripts/train_unified.sh DATA RUNS_DIR STEPS INIT [ALIGN]
+#   INIT: the shared start (a run folder or .safetensors); ALIGN: features (default, the
+#   broadcastable runs <method>) or points (the upper-bound runs <method>_points).
+set -euo pipefail
+DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}; INIT=${4:?INIT}; ALIGN=${5:-features}
+COFF=${COFF:-coff}
+CONFIG=coff/configs/unified.yaml
+mkdir -p "$RUNS"
+run() {  # FUSION: one run, resumed when it has a checkpoint
+  local name=$1
+  [ "$ALIGN" = points ] && name=${1}_points
+  local again=()
+  [ -f "$RUNS/$name/state.pt" ] && again=(--resume)
+  $COFF train --data "$DATA" --fusion "$1" --align "$ALIGN" --config "$CONFIG" --init "$INIT" \
+    --out "$RUNS/$name" --steps "$STEPS" --threads 1 "${again[@]}"
+}
+if [ "$ALIGN" = points ]; then
+  chain_a() { run fcooper; run coff_noenh; }
+  chain_b() { run attfuse; run coff; }
+else
+  chain_a() { run fcooper; run coff_noenh; run ego; }
+  chain_b() { run attfuse; run coff; run early; }
+fi
+chain_a > "$RUNS/chain_a_$ALIGN.log" 2>&1 &
+chain_b > "$RUNS/chain_b_$ALIGN.log" 2>&1 &
+wait
