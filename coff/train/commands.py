@@ -42,6 +42,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("--batch-size", type=int, help="override train.batch_size")
     p.add_argument("--device", help="cpu / cuda (default: cuda if available)")
     p.add_argument("--threads", type=int, help="torch CPU threads (1 is faster on an oversubscribed CPU)")
+    p.add_argument("--frame-cache", type=Path,
+                   help="folder where frames, once read, are kept as pickles for later epochs and runs (shared "
+                        "by runs side by side; never inside --data; delete it to free the space)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     add_dataset_arguments(p)
     p.set_defaults(func=run_train)
@@ -84,13 +87,16 @@ def run_train(args: argparse.Namespace) -> int:
         fusion_section = {**fusion_section, "align": args.align}
     fusion_cfg = FusionConfig.from_dict(fusion_section, str(args.config))
 
+    if args.frame_cache is not None and args.data.resolve() in (args.frame_cache.resolve(), *args.frame_cache.resolve().parents):
+        raise ValueError(f"--frame-cache {args.frame_cache} lies inside --data {args.data}: choose a folder outside "
+                         f"the dataset")
     if not (args.data / args.split).is_dir():
         raise FileNotFoundError(f"no {args.split}/ split under {args.data}")
     frames = dataset_from_args(args, args.data, args.split, max_senders=train_cfg.max_senders)
     val = dataset_from_args(args, args.data, args.val_split) if (args.data / args.val_split).is_dir() else None
     result = train(model_cfg, train_cfg, frames, args.out, fusion=args.fusion, fusion_cfg=fusion_cfg,
                    val_frames=val, resume=args.resume, init=args.init, device=resolve_device(args.device),
-                   progress=not args.no_progress, overwrite=args.overwrite)
+                   progress=not args.no_progress, overwrite=args.overwrite, frame_cache=args.frame_cache)
     if result.last_loss != result.last_loss:  # NaN: no step ran (a resumed run that was complete)
         print(f"{result.out_dir} is already at step {result.step}: nothing left to train")
     else:

@@ -85,35 +85,6 @@ class TrainFrames(torch.utils.data.Dataset):
         return frame
 
 
-class CachedFrames(Sequence):
-    """A frame sequence whose frames, once read, stay in memory until ``max_gb`` of points is held.
-
-    Reading an OPV2V frame is mostly YAML parsing (~0.7 s per frame); the frames are never changed
-    in place (augmentation returns new ones), so a cached frame is the frame read again.
-    """
-
-    def __init__(self, frames: Sequence[CoopFrame], max_gb: float):
-        self.frames, self.budget, self.held = frames, int(max_gb * 1e9), 0
-        self._cache: dict[int, CoopFrame] = {}
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __getitem__(self, index: int) -> CoopFrame:
-        frame = self._cache.get(index)
-        if frame is None:
-            frame = self.frames[index]
-            size = sum(a.points.nbytes for a in frame.agents)
-            if self.held + size <= self.budget:
-                self._cache[index], self.held = frame, self.held + size
-        return frame
-
-
-def cached(frames: Sequence[CoopFrame], max_gb: float) -> Sequence[CoopFrame]:
-    """``frames`` behind a :class:`CachedFrames` of ``max_gb`` (unchanged when 0)."""
-    return CachedFrames(frames, max_gb) if max_gb > 0 else frames
-
-
 def camera_cropped(frame: CoopFrame) -> CoopFrame:
     """A camera-labelled frame (KITTI) keeps only the receiver's points in the image.
 

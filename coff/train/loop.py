@@ -35,7 +35,8 @@ from coff.model.config import ModelConfig, TrainConfig
 from coff.model.detector import CooperativeDetector
 from coff.model.device import resolve_device
 from coff.train import checkpoint as ckpt
-from coff.train.dataset import Realism, TrainFrames, cached, collate_frames, epoch_batches, training_boxes
+from coff.data.cache import cached
+from coff.train.dataset import Realism, TrainFrames, collate_frames, epoch_batches, training_boxes
 from coff.train.distributed import DistInfo, barrier, broadcast_buffers, init_from_env
 
 TRAINABLE_FUSIONS = TRAINABLE_METHODS
@@ -149,11 +150,12 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
           fusion: str = "ego", fusion_cfg=None, val_frames: Sequence[CoopFrame] | None = None,
           resume: bool = False, init: str | Path | None = None, device: str | torch.device | None = None,
           stop_at: int | None = None, progress: bool = True, rank: int | None = None,
-          overwrite: bool = False) -> TrainResult:
+          overwrite: bool = False, frame_cache: str | Path | None = None) -> TrainResult:
     """Train a detector into ``out_dir``; ``stop_at`` ends this call early (the schedule still
     spans the full run), ``resume`` continues from ``out_dir``'s checkpoint, ``overwrite`` deletes
     the run already in ``out_dir`` (without either, a folder holding a run is refused before anything
-    is written). ``rank`` is ignored (spawn_local passes it); the process group comes from the
+    is written). ``frame_cache``: a folder where read frames are kept for later runs
+    (coff.data.cache). ``rank`` is ignored (spawn_local passes it); the process group comes from the
     environment.  Ctrl-C / SIGTERM: see the module docstring (raises TrainingInterrupted)."""
     if fusion not in TRAINABLE_FUSIONS:
         raise ValueError(f"--fusion must be one of {TRAINABLE_FUSIONS}, got {fusion!r}")
@@ -180,9 +182,9 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
             objective, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(detector.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
 
-    train_frames = cached(train_frames, train_cfg.cache_gb)
-    if val_frames and train_cfg.cache_gb:
-        val_frames = cached(val_frames, train_cfg.cache_gb)
+    train_frames = cached(train_frames, train_cfg.cache_gb, frame_cache)
+    if val_frames:
+        val_frames = cached(val_frames, train_cfg.cache_gb, frame_cache)
     data = TrainFrames(train_frames, train_cfg.seed, train_cfg.augment, Realism.of(train_cfg))
     if train_cfg.augment and train_cfg.gt_sampling > 0:
         data.object_bank()  # cut here, once: DataLoader workers fork with it instead of each cutting one

@@ -8,7 +8,7 @@ import yaml
 from coff.model.config import TrainConfig
 from coff.model.detector import load_detector
 from coff.train import checkpoint as ckpt
-from coff.train.dataset import cached
+from coff.data.cache import cached
 from coff.train.loop import train
 from coff.train.synthetic import synthetic_frames, tiny_model_config
 
