@@ -5,6 +5,7 @@
 # usage: scripts/train_unified.sh DATA RUNS_DIR STEPS INIT [ALIGN]
 #   INIT: the shared start (a run folder or .safetensors); ALIGN: features (default, the
 #   broadcastable runs <method>) or points (the upper-bound runs <method>_points).
+#   FRAME_CACHE=DIR keeps the frames read as pickles there, shared by both chains (coff train --frame-cache).
 set -euo pipefail
 DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}; INIT=${4:?INIT}; ALIGN=${5:-features}
 COFF=${COFF:-coff}
@@ -13,10 +14,11 @@ mkdir -p "$RUNS"
 run() {  # FUSION: one run, resumed when it has a checkpoint
   local name=$1
   [ "$ALIGN" = points ] && name=${1}_points
-  local again=()
+  local again=() cache=()
+  [ -n "${FRAME_CACHE:-}" ] && cache=(--frame-cache "$FRAME_CACHE")
   [ -f "$RUNS/$name/state.pt" ] && again=(--resume)
   $COFF train --data "$DATA" --fusion "$1" --align "$ALIGN" --config "$CONFIG" --init "$INIT" \
-    --out "$RUNS/$name" --steps "$STEPS" --threads 1 "${again[@]}"
+    --out "$RUNS/$name" --steps "$STEPS" --threads 1 "${cache[@]}" "${again[@]}"
 }
 if [ "$ALIGN" = points ]; then
   chain_a() { run fcooper; run coff_noenh; }
