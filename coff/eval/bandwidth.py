@@ -4,10 +4,13 @@ The paper's argument for feature fusion is bandwidth: raw points (Cooper) are la
 map is "a fraction of the original data size", and boxes (late fusion) are tiny.  The functions
 here count payload bytes from formulas (no framing); :func:`wire_bytes` measures a real signed
 V2V message (:mod:`coff.v2v.message`, default sparse16 + zstd) when that module is present.
+:func:`payload_bytes` counts one frame's payloads for its record, :func:`bandwidth_summary` the
+means over the records for metrics.json.
 """
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import numpy as np
 
@@ -103,3 +106,59 @@ def fits_link(bytes_per_frame: float, budget: int = LINK_BUDGET_BYTES) -> bool:
 def megabits(n_bytes: float) -> float:
     """Bytes -> Mbit (10^6 bits), for the report."""
     return n_bytes * 8 / 1e6
+
+
+# ----------------------------------------------------------------------------- per frame and summary
+
+MAP_ENCODINGS = ("dense32", "dense16", "sparse16", "sparse32")
+
+
+def payload_bytes(sender_points: Sequence[int], sender_maps, sender_detections: Sequence, grid) -> dict[str, int]:
+    """Bytes the receiver gets this frame, per payload kind, summed over the senders used.
+
+    ``sender_points``: each sender's cloud size (Cooper); ``sender_maps``: the (K, C, H, W) maps as
+    sent (the F-Cooper weights'); ``sender_detections``: each sender's own boxes (late fusion).
+    """
+    out = {"early": sum(raw_points_bytes(n) for n in sender_points)}
+    for sender_map in sender_maps:
+        for name, size in map_payloads(sender_map, grid).items():
+            out[name] = out.get(name, 0) + size
+    for name in MAP_ENCODINGS:
+        out.setdefault(name, 0)
+    out["late"] = sum(boxes_bytes(len(d)) for d in sender_detections)
+    out["n_senders"] = len(sender_points)
+    return out
+
+
+def bandwidth_summary(records: Sequence, main: Sequence[str], feature_methods: Sequence[str]) -> dict:
+    """Mean bytes per frame per method, per encoding, and whether each fits the 2.7 Mbit budget.
+
+    ``records``: FrameRecords (their ``payload_bytes``); ``feature_methods``: the variants of
+    ``main`` that send a feature map.
+    """
+    def mean_of(key: str) -> float:
+        values = [r.payload_bytes.get(key, 0) for r in records]
+        return float(np.mean(values)) if values else 0.0
+
+    feature_key = "wire" if any("wire" in r.payload_bytes for r in records) else "sparse16"
+    per_method = {"ego": 0.0, "late": mean_of("late"), "early": mean_of("early")}
+    per_method.update({m: mean_of(feature_key) for m in feature_methods if m in main})
+    encodings = {k: mean_of(k) for k in ("dense32", "dense16", "sparse32", "sparse16", "wire")
+                 if any(k in r.payload_bytes for r in records)}
+    senders = float(np.mean([r.payload_bytes.get("n_senders", 0) for r in records])) if records else 0.0
+
+    def per_message(key: str) -> float:
+        values = [r.payload_bytes.get(key, 0) / r.payload_bytes["n_senders"] for r in records
+                  if r.payload_bytes.get("n_senders")]
+        return float(np.mean(values)) if values else 0.0
+
+    payload_key = {"late": "late", "early": "early", **{m: feature_key for m in per_method if m not in ("ego", "late", "early")}}
+    per_sender = {m: (per_message(payload_key[m]) if m in payload_key else 0.0) for m in per_method}
+    per_sender.update({f"map {k}": per_message(k) for k in encodings})
+    return {
+        "per_method": per_method, "feature_encoding": feature_key, "encodings": encodings,
+        "per_sender_message": per_sender,
+        "mean_senders_per_frame": senders, "budget_bytes_per_frame": LINK_BUDGET_BYTES,
+        "fits_budget": {k: fits_link(v) for k, v in {**per_method, **encodings}.items()},
+        "fits_budget_per_sender": {k: fits_link(v) for k, v in per_sender.items()},
+    }

@@ -22,8 +22,10 @@ from tqdm import tqdm
 
 from coff.data.types import CoopFrame, Detections
 from coff.eval import metrics
-from coff.eval.experiments import (EvalConfig, FrameRecord, counted_gt, encode_frame, evaluate_records,
-                                   scenario_kind, selected_senders)
+from coff.eval.encoding import encode_frame
+from coff.eval.ground_truth import counted_gt
+from coff.eval.received import selected_senders
+from coff.eval.records import EvalConfig, FrameRecord, evaluate_records, scenario_kind
 from coff.fusion.config import FusionConfig
 from coff.fusion.pipeline import fuse_maps
 
@@ -273,8 +275,8 @@ def run_calibration(data: Path, weights: str = "default", out: Path = Path("cali
     import itertools
 
     from coff.data.datasets import open_dataset
-    from coff.eval.experiments import dataset_frames
-    from coff.eval.report import resolve_device
+    from coff.eval.demo_data import dataset_frames
+    from coff.model.device import resolve_device
     from coff.model.detector import load_detector
 
     base = base or FusionConfig()

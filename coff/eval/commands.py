@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from coff.data.datasets import add_dataset_arguments
-from coff.eval.experiments import GT_RULES
+from coff.eval.records import GT_RULES
 
 
 def add_commands(subparsers) -> None:
@@ -138,7 +138,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _configs(args):
-    from coff.eval.experiments import EvalConfig
+    from coff.eval.records import EvalConfig
     from coff.fusion.config import FusionConfig
 
     if getattr(args, "max_frames", None) is not None and args.max_frames < 1:
@@ -156,7 +156,8 @@ def _configs(args):
 
 
 def _evaluate(args, data: Path, split: str, out: Path | None = None) -> dict:
-    from coff.eval.report import evaluate_split, main_table
+    from coff.eval.experiments import evaluate_split
+    from coff.eval.report import main_table
 
     fusion_cfg, cfg = _configs(args)
     perturbation, defence = channel_from_args(args) if hasattr(args, "pose_noise") else (None, None)
@@ -213,7 +214,7 @@ def _fmt(value) -> str:
 
 
 def cmd_demo(args) -> int:
-    from coff.eval.experiments import make_demo_data
+    from coff.eval.demo_data import make_demo_data
 
     start = time.perf_counter()
     data = args.data or args.out / "data"
@@ -225,7 +226,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from coff.eval.experiments import make_demo_data
+    from coff.eval.demo_data import make_demo_data
     from coff.eval.reproduce import write_reproduce_report
 
     start = time.perf_counter()
@@ -243,9 +244,9 @@ def cmd_reproduce(args) -> int:
 
 def cmd_robustness(args) -> int:
     from coff.data.datasets import open_dataset
-    from coff.eval.experiments import make_demo_data
+    from coff.eval.demo_data import make_demo_data
     from coff.eval.protocols import load_weight_set
-    from coff.eval.report import resolve_device
+    from coff.model.device import resolve_device
     from coff.eval.robustness import mixed_sensor_rows, run_sweeps, write_robustness_report
 
     start = time.perf_counter()

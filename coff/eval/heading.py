@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-from coff.eval.experiments import EvalConfig, FrameRecord, evaluate_records
+from coff.eval.records import EvalConfig, FrameRecord, evaluate_records
 
 DEFAULT_EDGES_DEG = (0.0, 30.0, 60.0, 120.0, 150.0, 180.0)
 

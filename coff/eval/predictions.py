@@ -20,8 +20,10 @@ from tqdm import tqdm
 from coff.data.datasets import open_dataset
 from coff.data.errors import DataError
 from coff.data.types import Detections
-from coff.eval.experiments import (EvalConfig, FrameRecord, by_scenario, camera_filtered, counted_gt,
-                                   protocol_block, scenario_kind)
+from coff.eval.camera_filter import camera_filtered
+from coff.eval.ground_truth import counted_gt
+from coff.eval.records import EvalConfig, FrameRecord, by_scenario, scenario_kind
+from coff.eval.summaries import counts_block
 from coff.geometry.grid import BEVGrid
 
 
@@ -118,7 +120,7 @@ def evaluate_predictions(data: Path, split: str, predictions: Path, out: Path, c
     summary = {"config": {"data": str(data), "split": split, "predictions": str(predictions), "method": method,
                           "model_id": _one_value(loaded, "model_id", predictions), "eval": cfg.to_dict(),
                           "grid": grid_record(grid), "frames": len(records)},
-               "counts": protocol_block(records),
+               "counts": counts_block(records),
                "methods": stats.with_intervals(methods, intervals["methods"])}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

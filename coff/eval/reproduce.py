@@ -8,10 +8,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from coff.eval.experiments import KINDS
+from coff.eval.protocols import TRAINED
+from coff.eval.records import KINDS
+from coff.fusion.pipeline import METHODS
 
 SCENARIOS = (*KINDS, "all")
-METHOD_ORDER = ("ego", "late", "early", "fcooper", "coff_noenh", "coff", "coff_trained")
+METHOD_ORDER = (*METHODS, TRAINED)
 COMPARISONS = (("fcooper", "late"), ("early", "fcooper"), ("early", "late"), ("coff", "fcooper"),
                ("coff_noenh", "fcooper"), ("coff", "coff_noenh"), ("fcooper", "ego"))
 EGO_NEAR_AP_TARGET = 0.85

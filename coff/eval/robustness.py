@@ -18,11 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from coff.channel.perturb import Perturbation, count_frames, perturbed_frames
-from coff.eval.experiments import EvalConfig, run_experiments, summarize
+from coff.eval.experiments import run_experiments
+from coff.eval.records import EvalConfig
+from coff.eval.summaries import summarize, target_hit_rate, undefended_records
 from coff.fusion.defence import DefenceConfig
+from coff.fusion.pipeline import METHODS
 
-METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff")
-COOPERATIVE = METHODS[1:]
+COOPERATIVE = tuple(m for m in METHODS if m != "ego")
 NOISE = (0.0, 0.2, 0.4, 0.6)
 SWEEPS: dict[str, list[tuple[str, dict]]] = {
     "pose_noise": [(f"{s:g} m / {s:g} deg", {"pose_noise": (s, s)}) for s in NOISE],
@@ -101,8 +103,6 @@ def _one_setting(dataset, weight_set, p: Perturbation, defence: DefenceConfig, c
 
 def erase_success(erase: dict, clean_records: list, cfg: EvalConfig) -> dict:
     """Share of the erased cars found on the clean channel that the attack hid, per method (defence on / off)."""
-    from coff.eval.experiments import target_hit_rate, undefended_records
-
     targets, out = erase["erased_boxes"], {}
     if not targets:
         return out

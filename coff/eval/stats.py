@@ -48,6 +48,7 @@ import numpy as np
 
 from coff.eval import metrics
 from coff.eval.metrics import ALL_RANGE, DistanceRange, FrameEval, SplitMatches
+from coff.eval.records import BINS, KINDS, metric_frames
 
 DEFAULT_RESAMPLES = 1000
 DEFAULT_SEED = 0
@@ -332,11 +333,9 @@ def summary_intervals(records: Sequence, methods: Sequence[str], cfg) -> dict:
 
     ``methods``: ``METHOD -> SCENARIO -> near/far/all -> {"ap_ci95", "recall_ci95"}`` (``[low, high]``
     or None).  ``significance``: ``SCENARIO -> "a - b" -> {"diff_ap", "diff_ap_ci95", "significant"}``
-    for every pair of :func:`method_pairs` (bin ``all``).  ``records``: experiments.FrameRecord;
-    ``cfg``: experiments.EvalConfig (``bootstrap`` resamples, 0 = intervals off; ``bootstrap_seed``).
+    for every pair of :func:`method_pairs` (bin ``all``).  ``records``: records.FrameRecord;
+    ``cfg``: records.EvalConfig (``bootstrap`` resamples, 0 = intervals off; ``bootstrap_seed``).
     """
-    from coff.eval.experiments import BINS, KINDS, metric_frames  # lazy: experiments imports this module
-
     n_resamples = int(getattr(cfg, "bootstrap", DEFAULT_RESAMPLES))
     seed = int(getattr(cfg, "bootstrap_seed", DEFAULT_SEED))
     if n_resamples < 0:

@@ -7,10 +7,17 @@ import pytest
 import torch
 
 from coff.data.types import AgentObservation, CoopFrame, Detections, GroundTruth
-from coff.eval import experiments as ex
 from coff.eval import plots
+from coff.eval.encoding import encode_frame
+from coff.eval.experiments import run_experiments
+from coff.eval.ground_truth import counted_gt
+from coff.eval.ranges import detected_ranges
+from coff.eval.received import selected_senders
+from coff.eval.records import EvalConfig, FrameRecord, evaluate_records
 from coff.eval.report import main_table, write_outputs
+from coff.eval.summaries import improvement_pct, per_frame_improvement, s_distribution, summarize
 from coff.fusion.config import FusionConfig
+from coff.fusion.pipeline import METHODS
 from coff.geometry.boxes import points_in_boxes, world_to_sensor_boxes
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import invert, pose_to_matrix, transform_points
@@ -18,7 +25,6 @@ from coff.model.config import ModelConfig
 from coff.model.detector import CooperativeDetector
 
 GRID = BEVGrid(x_range=(0.0, 25.6), y_range=(-12.8, 12.8), z_range=(-3.0, 1.0), cell=0.8, stride=2)
-METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff")
 BLOCK_KEYS = {"precision", "recall", "recall_ci95", "ap", "ap_ci95", "tp", "fp", "gt"}
 
 
@@ -64,10 +70,10 @@ def detector():
 @pytest.fixture(scope="module")
 def tiny_run(detector, tmp_path_factory):
     frames = [synthetic_frame("intersection_0_000", "000068", 1), synthetic_frame("parking_0_000", "000068", 2)]
-    cfg = ex.EvalConfig(y_values=(1.0, 3.0), x_scales=(0.5,))
+    cfg = EvalConfig(y_values=(1.0, 3.0), x_scales=(0.5,))
     fusion_cfg = FusionConfig()
-    run = ex.run_experiments(detector, frames, fusion_cfg, cfg, progress=False)
-    summary = ex.summarize(run, cfg, fusion_cfg, {"data": "synthetic", "split": "test"})
+    run = run_experiments(detector, frames, fusion_cfg, cfg, progress=False)
+    summary = summarize(run, cfg, fusion_cfg, {"data": "synthetic", "split": "test"})
     out = tmp_path_factory.mktemp("report")
     paths = write_outputs(run, summary, cfg, out)
     return run, summary, paths, out
@@ -157,18 +163,18 @@ def test_main_table_lists_rows_and_methods(tiny_run):
         assert method in text
 
 
-def _record(kind, gt, dets: dict) -> ex.FrameRecord:
-    r = ex.FrameRecord(f"{kind}_0_000", kind, "vlp16", "000068", 1, np.asarray(gt, float).reshape(-1, 7), {})
+def _record(kind, gt, dets: dict) -> FrameRecord:
+    r = FrameRecord(f"{kind}_0_000", kind, "vlp16", "000068", 1, np.asarray(gt, float).reshape(-1, 7), {})
     r.detections = {k: Detections(np.asarray(b, float).reshape(-1, 7), s) for k, (b, s) in dets.items()}
     return r
 
 
 def test_s_distribution_comes_from_the_shipped_weights_only(detector):
     frames = [synthetic_frame("intersection_0_000", "000068", 1)]
-    cfg, fusion_cfg = ex.EvalConfig(sensitivity=False, senders_study=False), FusionConfig()
-    run = ex.run_experiments(detector, frames, fusion_cfg, cfg, trained_detector=detector, progress=False)
+    cfg, fusion_cfg = EvalConfig(sensitivity=False, senders_study=False), FusionConfig()
+    run = run_experiments(detector, frames, fusion_cfg, cfg, trained_detector=detector, progress=False)
     assert "coff_trained" in run.records[0].detections
-    sd = ex.s_distribution(run.records, run, fusion_cfg)
+    sd = s_distribution(run.records, run, fusion_cfg)
     assert sd["mean_l2"]["variant"] == "coff" and sd["per_channel"]["variant"] == "coff_per_channel"
 
 
@@ -179,24 +185,24 @@ def test_improvement_and_range_on_hand_built_records():
     # ego finds one near car; coff finds both near and one far; fcooper finds both near
     rec = _record("intersection", gt, {"ego": (near[:1], [0.9]), "fcooper": (near, [0.9, 0.8]),
                                        "coff": (near + far[:1], [0.9, 0.8, 0.7])})
-    cfg = ex.EvalConfig()
-    blocks = ex.evaluate_records([rec], "coff", cfg)
+    cfg = EvalConfig()
+    blocks = evaluate_records([rec], "coff", cfg)
     assert blocks["near"]["recall"] == 1.0 and blocks["far"]["recall"] == 0.5
     assert blocks["all"]["tp"] == 3 and blocks["all"]["fp"] == 0 and blocks["all"]["gt"] == 4
-    imp = ex.per_frame_improvement([rec], "coff", cfg)
+    imp = per_frame_improvement([rec], "coff", cfg)
     assert imp["near"] == [100.0]  # recall 1.0 vs 0.5
     assert imp["far"] == []  # ego finds no far car: relative improvement undefined, frame left out
-    ranges = np.sort(ex.detected_ranges([rec], "coff", cfg))
+    ranges = np.sort(detected_ranges([rec], "coff", cfg))
     np.testing.assert_allclose(ranges, [10.0, math.hypot(12, 5), 30.0])
-    assert ex.improvement_pct(0.75, 0.5) == 50.0 and ex.improvement_pct(0.5, 0.0) is None
+    assert improvement_pct(0.75, 0.5) == 50.0 and improvement_pct(0.5, 0.0) is None
 
 
 def test_counted_gt_uses_the_clouds_when_visibility_is_missing():
     frame = synthetic_frame("parking_0_000", "000068", 3)
     frame.gt.visibility = {}
-    boxes, stats = ex.counted_gt(frame, GRID, ex.EvalConfig(min_points=1))
+    boxes, stats = counted_gt(frame, GRID, EvalConfig(min_points=1))
     assert stats["counted"] == 3 and stats["in_range"] == 4
-    _, stats_all = ex.counted_gt(frame, GRID, ex.EvalConfig(min_points=0))
+    _, stats_all = counted_gt(frame, GRID, EvalConfig(min_points=0))
     assert stats_all["counted"] == 4
 
 
@@ -215,11 +221,11 @@ def test_calibration_on_cached_maps(detector, tmp_path):
     from coff.eval.calibrate import cache_frames, calibrate, write_calibration
 
     frames = [synthetic_frame("intersection_0_000", "000068", 1), synthetic_frame("parking_0_000", "000070", 4)]
-    cfg, fusion_cfg = ex.EvalConfig(), FusionConfig()
+    cfg, fusion_cfg = EvalConfig(), FusionConfig()
     cached = cache_frames(detector, frames, fusion_cfg, cfg, progress=False)
     # the cell-sparse cache rebuilds the encoder's maps exactly
     for frame, c in zip(frames, cached):
-        expected = ex.encode_frame(detector, frame, ex.selected_senders(frame, fusion_cfg), fusion_cfg).own_maps()
+        expected = encode_frame(detector, frame, selected_senders(frame, fusion_cfg), fusion_cfg).own_maps()
         assert torch.equal(c.maps(), expected)
     result = calibrate(detector, cached, cached, fusion_cfg, cfg, rounds=1,
                        candidates={"y": (1.0, 3.0), "c1": (0.8,)}, progress=False)

@@ -5,7 +5,10 @@ it was split into stages (issue 17), from tiny seeded detectors on hand-built fr
 through everything that ``coff demo`` does: the GT rules, the agreement gate, the map density check,
 the free-space box filter, a PGD attack, the camera filter with DontCare, the CoFF-trained column,
 the Y / X / sender / S studies, bootstrap intervals and the report's summaries.  Only timings are
-left out.  Regenerate (only for an intended change of a number) with
+left out, and the clock of the V2V message is pinned: its header carries the sender's encode time,
+whose digits change the measured wire bytes from run to run.  Methods added since the golden file
+was written are left out of the runs (:data:`GOLDEN_METHODS`), so that the comparison is of the
+same variants.  Regenerate (only for an intended change of a number) with
 ``COFF_WRITE_GOLDEN=1 .venv/bin/python -m pytest tests/eval/test_golden_metrics.py``.
 """
 from __future__ import annotations
@@ -17,13 +20,15 @@ import os
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 from coff.channel.perturb import Perturbation
 from coff.data.types import AgentObservation, CameraView, CoopFrame, GroundTruth
-from coff.eval.experiments import EvalConfig, WeightSet, paper_weights, run_experiments, summarize
+from coff.eval.experiments import run_experiments
+from coff.eval.protocols import WeightSet, paper_weights
+from coff.eval.records import EvalConfig
 from coff.eval.report import _json_safe
+from coff.eval.summaries import summarize
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import DefenceConfig
 from coff.geometry.boxes import points_in_boxes, world_to_sensor_boxes
@@ -35,6 +40,8 @@ from coff.model.detector import CooperativeDetector
 GOLDEN = Path(__file__).parent / "golden" / "metrics_small.json"
 GRID = BEVGrid(x_range=(0.0, 25.6), y_range=(-12.8, 12.8), z_range=(-3.0, 1.0), cell=0.8, stride=2)
 TIMINGS = ("seconds", "ms_per_sender")  # wall-clock numbers: never equal twice
+GOLDEN_METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff")
+GOLDEN_S_MODES = ("per_channel", "mean_l2")
 # KITTI-like camera along LiDAR +x: u = 621 - 700 y / x, v = 187.5 - 700 z / x, depth = x.
 PROJECTION = np.array([[621.0, -700.0, 0.0, 0.0], [187.5, 0.0, -700.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
 
@@ -68,13 +75,14 @@ def _frame(scenario: str, seed: int, n_senders: int, camera: CameraView | None =
                      camera=camera)
 
 
-def _detector(seed: int) -> CooperativeDetector:
+def _detector(seed: int, bias: float = -3.5) -> CooperativeDetector:
+    """A tiny seeded detector; a higher ``bias`` gives it confident boxes of its own (the gate compares them)."""
     torch.manual_seed(seed)
     cfg = ModelConfig(grid=GRID, pfn_channels=8, block1_channels=16, block1_layers=1, block2_channels=16,
                       block2_layers=1, channels=32)
     det = CooperativeDetector(cfg).eval()
     with torch.no_grad():  # empty cells below the cache threshold, occupied ones widely spread
-        det.anchor_head.conv_cls.bias.fill_(-3.5)
+        det.anchor_head.conv_cls.bias.fill_(bias)
         det.anchor_head.conv_cls.weight.mul_(100.0)
     return det
 
@@ -86,7 +94,8 @@ def _frames() -> list[CoopFrame]:
 
 
 def small_summaries() -> dict:
-    """Two small runs: the paper protocol with its studies, and per-method weights under a PGD attack."""
+    """Three small runs: the paper protocol with its studies, per-method weights under a PGD attack, and
+    a confident detector whose senders the agreement gate drops (one of two, or all)."""
     torch.set_num_threads(1)
     fusion_cfg, defence = FusionConfig(), DefenceConfig()
     paper_cfg = EvalConfig(y_values=(1.0, 3.0), x_scales=(0.5,), bootstrap=30)
@@ -112,7 +121,15 @@ def small_summaries() -> dict:
                                                              "perturbation": pgd.to_dict(),
                                                              "defence": dataclasses.asdict(defence),
                                                              "attack_targets": targets})
-    return without_timings(_json_safe({"paper": paper_summary, "per_method_pgd": attack_summary}))
+    gate_cfg = EvalConfig(sensitivity=False, senders_study=False, bootstrap=10)
+    frames = [_frame(f"multilane_{k}_000", seed, n) for k, (seed, n) in enumerate(((1, 2), (2, 1), (3, 2), (6, 2), (7, 1)))]
+    run = run_experiments(paper_weights(_detector(0, bias=-1.2)), frames, fusion_cfg, gate_cfg, progress=False,
+                          defence=defence)
+    gate_summary = summarize(run, gate_cfg, fusion_cfg, {"data": "synthetic", "split": "test",
+                                                         "perturbation": clean.to_dict(),
+                                                         "defence": dataclasses.asdict(defence)})
+    return without_timings(_json_safe({"paper": paper_summary, "per_method_pgd": attack_summary,
+                                       "gate": gate_summary}))
 
 
 def without_timings(doc):
@@ -147,7 +164,25 @@ def test_differences_can_fail():
     assert without_timings({"seconds": 3.0, "x": {"ms_per_sender": 1.0, "n": 2}}) == {"x": {"n": 2}}
 
 
-def test_metrics_equal_the_golden_file(one_thread):
+class _PinnedClock:
+    """``time`` as coff.v2v.message sees it: a constant clock (encode time 0 us, one send time)."""
+
+    @staticmethod
+    def perf_counter() -> float:
+        return 0.0
+
+    @staticmethod
+    def time_ns() -> int:
+        return 1_700_000_000_000_000_000
+
+
+def test_metrics_equal_the_golden_file(one_thread, monkeypatch):
+    from coff.eval.protocols import build_variants
+    from coff.v2v import message
+
+    monkeypatch.setattr(message, "time", _PinnedClock)
+    monkeypatch.setitem(build_variants.__globals__, "METHODS", GOLDEN_METHODS)
+    monkeypatch.setitem(build_variants.__globals__, "S_MODES", GOLDEN_S_MODES)
     got = small_summaries()
     if os.environ.get("COFF_WRITE_GOLDEN"):
         GOLDEN.parent.mkdir(exist_ok=True)
@@ -157,5 +192,6 @@ def test_metrics_equal_the_golden_file(one_thread):
     channel = want["per_method_pgd"]["channel"]
     assert channel["perturbation"]["attack"] == "pgd" and channel["methods"]
     assert want["paper"]["counts"]["other"]["frames"] == 1 and "coff_trained" in want["paper"]["methods"]
+    assert want["gate"]["counts"]["all"]["senders"] == {"0": 1, "1": 2, "2": 2}  # gated: 8 senders -> 6
     found = differences(got, want)
     assert not found, f"{len(found)} numbers differ from {GOLDEN.name}:\n" + "\n".join(found[:40])

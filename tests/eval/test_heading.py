@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from coff.data.types import Detections
-from coff.eval.experiments import EvalConfig, FrameRecord
+from coff.eval.records import EvalConfig, FrameRecord
 from coff.eval.heading import ap_by_relative_heading, fold_heading_deg, frame_heading_deg, heading_bin
 
 CAR = [10.0, 0.0, -1.0, 3.9, 1.6, 1.56, 0.0]

@@ -3,7 +3,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from coff.eval.experiments import EvalConfig, build_variants
+from coff.eval.protocols import build_variants
+from coff.eval.records import EvalConfig
 from coff.eval.protocols import load_weight_set
 from coff.fusion.config import FusionConfig
 from coff.model.config import save_config

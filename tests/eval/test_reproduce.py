@@ -4,7 +4,8 @@ import json
 import numpy as np
 
 from coff.data.types import Detections
-from coff.eval import experiments as ex
+from coff.eval.ground_truth import receiver_visible
+from coff.eval.records import FrameRecord
 from coff.eval.reproduce import difference, targets, write_reproduce_report
 
 
@@ -47,11 +48,11 @@ def test_targets_verdicts(tmp_path):
 def test_receiver_visible_keeps_seen_cars_and_ignores_detections_of_the_others():
     car = lambda x: [x, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]
     gt = np.array([car(10), car(30)])
-    record = ex.FrameRecord("multilane_0_000", "multilane", "hdl64", "000000", 1, gt, {},
+    record = FrameRecord("multilane_0_000", "multilane", "hdl64", "000000", 1, gt, {},
                             gt_receiver_points=np.array([12, 2]))
     record.detections["ego"] = Detections(np.array([car(10.1), car(30.1), car(50)]), np.array([0.9, 0.8, 0.7]))
-    (kept,) = ex.receiver_visible([record], min_points=5)
+    (kept,) = receiver_visible([record], min_points=5)
     assert np.array_equal(kept.gt_boxes, gt[:1])
     # the detection of the 2-point car is neither a TP nor an FP; the one at 50 m stays an FP
     np.testing.assert_allclose(kept.detections["ego"].boxes[:, 0], [10.1, 50.0])
-    assert ex.receiver_visible([ex.FrameRecord("s", "multilane", "", "0", 0, gt, {})]) == []
+    assert receiver_visible([FrameRecord("s", "multilane", "", "0", 0, gt, {})]) == []

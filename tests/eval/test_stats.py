@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from coff.data.types import Detections
-from coff.eval import experiments as ex
 from coff.eval import metrics, stats
 from coff.eval.metrics import ALL_RANGE, FrameEval
+from coff.eval.records import EvalConfig, ExperimentRun, FrameRecord, Variant, evaluate_records, metric_frames
 from coff.eval.report import main_table, significance_table, write_metrics, write_report
+from coff.eval.summaries import summarize
 from coff.fusion.config import FusionConfig
 
 from test_eval_report_run import GRID, METHODS, _car, detector, tiny_run  # noqa: F401  (fixtures reused)
@@ -195,7 +196,7 @@ def _records(n, seed):
         dist = np.hypot(gt[:, 0], gt[:, 1])
         stats_ = {"in_range": 3, "counted": 3, "excluded_few_points": 0,
                   "near": int((dist < 20).sum()), "far": int((dist >= 20).sum())}
-        r = ex.FrameRecord(f"{kind}_0_000", kind, "vlp16", f"{i:06d}", 1, gt, stats_)
+        r = FrameRecord(f"{kind}_0_000", kind, "vlp16", f"{i:06d}", 1, gt, stats_)
         for m in METHODS:
             noise = np.array([_car(x, y) for x, y in zip(rng.uniform(3, 24, 2), rng.uniform(-11, 11, 2))])
             if m == "coff":
@@ -210,14 +211,14 @@ def _records(n, seed):
 
 
 def _run(records):
-    variants = [ex.Variant(m, m, FusionConfig()) for m in METHODS]
-    return ex.ExperimentRun(records, variants, [], GRID, 1.0, [])
+    variants = [Variant(m, m, FusionConfig()) for m in METHODS]
+    return ExperimentRun(records, variants, [], GRID, 1.0, [])
 
 
 def test_summarize_puts_intervals_beside_ap_and_recall(tmp_path):
     records = _records(24, seed=17)
-    cfg = ex.EvalConfig(bootstrap=300, bootstrap_seed=2)
-    summary = ex.summarize(_run(records), cfg, FusionConfig(), {"data": "synthetic", "split": "test"})
+    cfg = EvalConfig(bootstrap=300, bootstrap_seed=2)
+    summary = summarize(_run(records), cfg, FusionConfig(), {"data": "synthetic", "split": "test"})
     assert summary["config"]["eval"]["bootstrap"] == 300 and summary["config"]["eval"]["bootstrap_seed"] == 2
     for m in METHODS:
         for scenario in ("multilane", "intersection", "parking", "all"):
@@ -231,7 +232,7 @@ def test_summarize_puts_intervals_beside_ap_and_recall(tmp_path):
                         low, high = block[f"{key}_ci95"]
                         assert low <= block[key] <= high
     # the point values are unchanged
-    assert summary["methods"]["coff"]["all"]["all"]["ap"] == ex.evaluate_records(records, "coff", cfg)["all"]["ap"]
+    assert summary["methods"]["coff"]["all"]["all"]["ap"] == evaluate_records(records, "coff", cfg)["all"]["ap"]
     assert summary["methods"]["coff"]["multilane"]["all"]["ap_ci95"] is None  # no frame there
     sig = summary["significance"]
     assert set(sig) == {"multilane", "intersection", "parking", "all"}
@@ -244,7 +245,7 @@ def test_summarize_puts_intervals_beside_ap_and_recall(tmp_path):
     assert sig["multilane"]["coff - ego"] == {"diff_ap": None, "diff_ap_ci95": None, "significant": None}
     # one scenario's interval depends on its own frames only (each subset resampled alone, same seed)
     parking = [r for r in records if r.kind == "parking"]
-    alone = stats.bootstrap_ci(ex.metric_frames(parking, "coff"), n_resamples=300, seed=2)
+    alone = stats.bootstrap_ci(metric_frames(parking, "coff"), n_resamples=300, seed=2)
     assert summary["methods"]["coff"]["parking"]["all"]["ap_ci95"] == alone["ap_ci95"]
 
     # JSON, the printed table and report.md
@@ -261,7 +262,7 @@ def test_summarize_puts_intervals_beside_ap_and_recall(tmp_path):
 
 def test_summarize_without_bootstrap_has_null_intervals():
     records = _records(6, seed=18)
-    summary = ex.summarize(_run(records), ex.EvalConfig(bootstrap=0), FusionConfig())
+    summary = summarize(_run(records), EvalConfig(bootstrap=0), FusionConfig())
     block = summary["methods"]["coff"]["all"]["all"]
     assert block["ap"] is not None and block["ap_ci95"] is None and block["recall_ci95"] is None
     assert summary["significance"]["all"]["coff - ego"]["diff_ap_ci95"] is None

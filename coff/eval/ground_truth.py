@@ -1,0 +1,105 @@
+"""Which ground truth counts: the rules, in one place.
+
+* ``coff`` (default): a car whose BEV centre lies inside the receiver's grid and that has at least
+  ``EvalConfig.min_points`` LiDAR points in any agent's cloud.
+* ``opencood``: all eight corners inside the grid's x, y and z ranges (OpenCOOD's
+  ``mask_boxes_outside_range`` on the GT), no visibility test, so cars nobody sees count and
+  trucks taller than the z range never do.
+* A frame with a camera (KITTI) keeps only the boxes in its field of view: its labels cover
+  nothing else (the detections' side of that rule is :mod:`coff.eval.camera_filter`).
+* The single-vehicle target (:func:`receiver_visible`) counts only the cars the receiver itself
+  sees with >= :data:`RECEIVER_MIN_POINTS` points.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+
+from coff.data.types import CoopFrame, Detections
+from coff.eval import metrics
+from coff.eval.records import EvalConfig, FrameRecord
+from coff.geometry.boxes import box_corners, points_in_boxes
+from coff.geometry.camera import boxes_in_fov
+from coff.geometry.grid import BEVGrid
+from coff.geometry.iou import bev_iou
+
+RECEIVER_MIN_POINTS = 5  # the single-vehicle target counts cars with >= 5 points of the receiver's own
+
+
+def visible_points(frame: CoopFrame) -> np.ndarray:
+    """(M,) points any agent got on each GT box: the file's counts, else counted from the clouds."""
+    counts = frame.gt.points_any_agent()
+    if frame.gt.visibility or len(frame.gt.boxes) == 0:
+        return counts
+    # No visibility in the files (real OPV2V, V2V4Real, KITTI): count the points inside each box.
+    per_agent = [points_in_boxes(a.points, frame.gt.in_sensor_frame(a.pose)).sum(axis=1) for a in frame.agents]
+    return np.max(np.stack(per_agent), axis=0)
+
+
+def corners_in_range(boxes: np.ndarray, grid: BEVGrid) -> np.ndarray:
+    """(N,) boxes whose 8 corners all lie inside the grid's x, y, z ranges (bounds included)."""
+    if len(boxes) == 0:
+        return np.zeros(0, dtype=bool)
+    corners = box_corners(boxes)  # (N, 8, 3)
+    lo = np.array([grid.x_range[0], grid.y_range[0], grid.z_range[0]])
+    hi = np.array([grid.x_range[1], grid.y_range[1], grid.z_range[1]])
+    return np.all((corners >= lo) & (corners <= hi), axis=(1, 2))
+
+
+def _counted_mask(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Receiver-frame GT boxes, which of them count, which are in range (by ``cfg.gt_rule``)."""
+    boxes = frame.gt_in_receiver_frame()
+    if cfg.gt_rule == "opencood":
+        in_range = corners_in_range(boxes, grid)
+        keep = in_range.copy()
+    else:
+        in_range = grid.contains(boxes[:, :2]) if len(boxes) else np.zeros(0, dtype=bool)
+        keep = metrics.gt_filter(boxes, visible_points(frame), grid, min_points=cfg.min_points) if len(boxes) else in_range
+    if frame.camera is not None and len(boxes):
+        in_fov = boxes_in_fov(boxes, frame.camera)
+        in_range, keep = in_range & in_fov, keep & in_fov
+    return boxes, keep, in_range
+
+
+def counted_gt(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> tuple[np.ndarray, dict[str, int]]:
+    """GT boxes in the receiver frame that count (in range, >= min_points), and the counts."""
+    boxes, keep, in_range = _counted_mask(frame, grid, cfg)
+    dist = np.hypot(boxes[keep, 0], boxes[keep, 1])
+    stats = {"in_range": int(in_range.sum()), "counted": int(keep.sum()),
+             "excluded_few_points": int(in_range.sum() - keep.sum()),
+             "near": int((dist < cfg.near_far_m).sum()), "far": int((dist >= cfg.near_far_m).sum())}
+    return boxes[keep], stats
+
+
+def receiver_points(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> np.ndarray:
+    """(M,) the receiver's own points on each counted GT box (the order of :func:`counted_gt`); -1 if unknown."""
+    _, keep, _ = _counted_mask(frame, grid, cfg)
+    own = frame.gt.visibility.get(frame.receiver.cav_id) if frame.gt.visibility else None
+    return np.asarray(own)[keep].astype(np.int64) if own is not None else np.full(int(keep.sum()), -1)
+
+
+def receiver_visible(records: Sequence[FrameRecord], min_points: int = RECEIVER_MIN_POINTS,
+                     iou_threshold: float = 0.5) -> list[FrameRecord]:
+    """Records whose GT is only the cars the receiver itself sees with >= ``min_points`` points.
+
+    Detections that match (BEV IoU >= ``iou_threshold``) one of the cars left out are dropped rather
+    than counted as false positives, as KITTI's "don't care" regions are.
+    """
+    out = []
+    for r in records:
+        if r.gt_receiver_points is None or np.any(r.gt_receiver_points < 0):
+            continue  # no per-agent visibility in the files: the filter is undefined
+        keep = r.gt_receiver_points >= min_points
+        left_out = r.gt_boxes[~keep]
+        detections, ignored = {}, {}
+        for name, d in r.detections.items():
+            ignore = (bev_iou(d.boxes, left_out) >= iou_threshold).any(axis=1) if len(left_out) and len(d) \
+                else np.zeros(len(d), dtype=bool)
+            detections[name] = Detections(d.boxes[~ignore], d.scores[~ignore])
+            if name in r.ignored:
+                ignored[name] = r.ignored[name][~ignore]
+        out.append(dataclasses.replace(r, gt_boxes=r.gt_boxes[keep], gt_receiver_points=r.gt_receiver_points[keep],
+                                       detections=detections, ignored=ignored))
+    return out
