@@ -1,0 +1,143 @@
+"""Training-step benchmark: ms per sample of today's path against the faster one, in one run.
+
+    .venv/bin/python bench/train_step.py --data /work/data/train_v4 [--split train] [--steps 6]
+
+A step is what `coff train` does for one batch of 2 frames: read the frames, augment them (GT sampling,
+flip/rotate/scale, point drop, intensity jitter), encode every agent, fuse (F-Cooper, sender maps
+warped: `align: features`), RPN + head, loss, backward, AdamW.  The model is coff/configs/unified.yaml
+(the extractor split every shipped method uses).  Three ways of running it are timed:
+
+* **before** (the loop as it was): every step reads its frames from the dataset (YAML + PCD), one
+  process with 2 torch threads;
+* **cached, 1 thread**: frames come from the frame cache (coff.data.cache), one process, 1 thread;
+* **cached, 2 runs x 1 thread side by side**: two such processes at once (two runs of a study).
+
+It prints the ms per sample of each (for side by side: wall time / samples of both runs), the ratio to
+before, and the step's FLOPs as a share of this machine's fp32 matmul peak at the same threads.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import torch
+
+
+def build(data: str, split: str, frames: int, cache: bool):
+    from coff.data.cache import cached
+    from coff.data.opv2v import OPV2VDataset
+    from coff.fusion.config import FusionConfig
+    from coff.model.config import load_config
+    from coff.model.detector import CooperativeDetector
+    from coff.train.dataset import Realism, TrainFrames
+    from coff.train.loop import FrameLoss
+
+    model_cfg, train_cfg = load_config("coff/configs/unified.yaml")
+    full = OPV2VDataset(data, split)
+    subset = [full._frames[i] for i in range(0, len(full), max(1, len(full) // frames))][:frames]
+    full._frames = subset  # the same frames every way of running
+    source = cached(full, max_gb=4.0) if cache else full
+    torch.manual_seed(0)
+    detector = CooperativeDetector(model_cfg)
+    objective = FrameLoss(detector, "fcooper", FusionConfig(align="features"))
+    dataset = TrainFrames(source, 0, True, Realism.of(train_cfg))
+    dataset.object_bank()
+    optimizer = torch.optim.AdamW(detector.parameters(), lr=1e-4)
+    return dataset, objective, optimizer
+
+
+def one_step(dataset, objective, optimizer, k: int) -> None:
+    n = len(dataset)
+    frames = [dataset[((2 * k) % n, k)], dataset[((2 * k + 1) % n, k)]]
+    losses = objective(frames)
+    optimizer.zero_grad(set_to_none=True)
+    losses["total"].backward()
+    optimizer.step()
+
+
+def worker(args) -> dict:
+    """Time ``args.steps`` steps after warming the cache (every frame read once) and one step."""
+    torch.set_num_threads(args.threads)
+    dataset, objective, optimizer = build(args.data, args.split, args.frames, args.cache)
+    if args.cache:
+        for i in range(len(dataset)):
+            dataset.frames[i]
+    one_step(dataset, objective, optimizer, 0)
+    start = time.perf_counter()
+    for k in range(1, args.steps + 1):
+        one_step(dataset, objective, optimizer, k)
+    wall = time.perf_counter() - start
+    return {"ms_per_step": 1e3 * wall / args.steps, "samples": 2 * args.steps, "wall_s": wall}
+
+
+def step_flops(args) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    dataset, objective, optimizer = build(args.data, args.split, 2, True)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        one_step(dataset, objective, optimizer, 0)
+    return float(counter.get_total_flops())
+
+
+def matmul_peak(threads: int, n: int = 2048) -> float:
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(5))
+    return 2 * n ** 3 / best / 1e9
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def spawn(args, threads: int, cache: bool, copies: int) -> tuple[list[dict], float]:
+    cmd = [sys.executable, __file__, "--worker", "--data", args.data, "--split", args.split, "--frames",
+           str(args.frames), "--steps", str(args.steps), "--threads", str(threads)] + (["--cache"] if cache else [])
+    start = time.perf_counter()
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True) for _ in range(copies)]
+    results = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
+    return results, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--split", default="train")
+    parser.add_argument("--frames", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=6)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--cache", action="store_true")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args)))
+        return
+    before, _ = spawn(args, threads=2, cache=False, copies=1)
+    alone, _ = spawn(args, threads=1, cache=True, copies=1)
+    pair, _ = spawn(args, threads=1, cache=True, copies=2)
+    flops = step_flops(args)
+    peak1, peak2 = matmul_peak(1), matmul_peak(2)
+    rows = [("before: read every step, 1 run x 2 threads", before[0]["ms_per_step"], 1, peak2),
+            ("cached, 1 run x 1 thread", alone[0]["ms_per_step"], 1, peak1),
+            # side by side, per sample of the machine: both runs' samples over the slower run's time
+            ("cached, 2 runs x 1 thread side by side", max(r["ms_per_step"] for r in pair), 2, peak2)]
+    base = rows[0][1] / 2
+    print(f"step: batch 2 frames, F-Cooper, align features, extractor split; {flops / 1e9:.1f} GFLOP per step; "
+          f"fp32 matmul peak {peak1:.0f} GFLOP/s (1 thread), {peak2:.0f} GFLOP/s (2 threads)")
+    print("| way of running | ms per step | ms per sample (machine) | vs before | share of fp32 matmul peak |")
+    print("|---|---|---|---|---|")
+    for name, ms_step, runs, peak in rows:
+        per_sample = ms_step / 2 / runs
+        achieved = runs * flops / (ms_step / 1e3) / 1e9
+        print(f"| {name} | {ms_step:.0f} | {per_sample:.0f} | {base / per_sample:.2f}x | {achieved / peak:.0%} |")
+
+
+if __name__ == "__main__":
+    main()
