@@ -15,6 +15,8 @@ from coff.data.kitti import KittiDataset, looks_like_kitti
 from coff.data.opv2v import OPV2VDataset
 
 FORMATS = ("auto", "opv2v", "v2xset", "v2v4real", "kitti")
+KITTI_SPLITS = ("training", "testing")  # KITTI's own split folders, in the order a split is taken from them
+DEFAULT_SPLIT = "test"  # the OPV2V layout's split when none is given
 # OPV2V and V2XSet share one reading (world-frame vehicles); V2V4Real's are in each CAV's frame.
 _FLAVOUR = {"auto": "auto", "opv2v": "opv2v", "v2xset": "opv2v", "v2v4real": "v2v4real"}
 
@@ -24,6 +26,31 @@ def detect_format(root: Path, split: str) -> str:
     (the OPV2V layout, whose reader tells V2V4Real files from OPV2V ones by their pose)."""
     root = Path(root)
     return "kitti" if looks_like_kitti(root / split) or looks_like_kitti(root) else "auto"
+
+
+def resolve_split(root: str | Path, split: str | None, format: str = "auto") -> tuple[Path, str]:
+    """``(root, split)`` to read; a ``split`` of None is taken from the layout.
+
+    KITTI (``format`` kitti, or auto and a KITTI layout): ``training`` when ``root/training`` holds
+    velodyne scans, else ``testing``, else the one split folder there is; a ``root`` that is itself
+    a split folder becomes its parent and its name.  Other formats: ``test``.  A given ``split`` is
+    returned as it is.
+    """
+    root = Path(root)
+    if split is not None or not root.is_dir():  # a missing root: open_dataset says so
+        return root, split or DEFAULT_SPLIT
+    found = sorted(p.name for p in root.iterdir() if p.is_dir() and looks_like_kitti(p))
+    if not (format == "kitti" or (format == "auto" and (found or looks_like_kitti(root)))):
+        return root, DEFAULT_SPLIT
+    preferred = [name for name in KITTI_SPLITS if name in found]
+    if preferred or len(found) == 1:
+        return root, (preferred or found)[0]
+    if looks_like_kitti(root):
+        return root.parent, root.name
+    if found:
+        raise DataError(root, None, f"several KITTI split folders ({', '.join(found)}): pass --split")
+    raise DataError(root, None, "not a KITTI root: no training/velodyne/*.bin or testing/velodyne/*.bin "
+                                "(nor velodyne/*.bin) in it")
 
 
 def open_dataset(root: str | Path, split: str, format: str = "auto", ego: int | None = None,

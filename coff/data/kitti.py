@@ -8,7 +8,7 @@ a rotation about it is the negative of one about the LiDAR's z, and ry = 0 heads
 LiDAR -y.  The frame has a single agent whose pose is the identity (world = LiDAR frame).
 
 The labels only cover the front camera's image, so a frame whose calib file exists carries
-``camera`` (:class:`coff.data.types.CameraView`): the LiDAR -> pixel matrix ``P2 @ R0_rect @
+``camera`` (:class:`coff.geometry.camera.CameraView`): the LiDAR -> pixel matrix ``P2 @ R0_rect @
 Tr_velo_to_cam`` (3 x 4), the image size and the 2D rects (label fields 4..7, ``x1 y1 x2 y2``) of
 the ``DontCare`` labels, regions where the benchmark ignores detections (see
 :mod:`coff.geometry.camera`).  The image size is read from the header of ``image_2/<id>.png``
@@ -29,8 +29,9 @@ from typing import Iterator, NamedTuple
 import numpy as np
 
 from coff.data.errors import DataError
-from coff.data.types import AgentObservation, CameraView, CoopFrame, GroundTruth
+from coff.data.types import AgentObservation, CoopFrame, GroundTruth
 from coff.geometry.boxes import box_corners
+from coff.geometry.camera import CameraView
 from coff.geometry.conventions import wrap_angle
 from coff.geometry.transforms import transform_points
 

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coff.geometry.boxes import check_boxes, world_to_sensor_boxes
+from coff.geometry.camera import CameraView  # a frame's camera, defined with its geometry
 
 
 @dataclass
@@ -56,38 +57,6 @@ class GroundTruth:
         if not self.visibility:
             return np.zeros(len(self.ids), dtype=np.int64)
         return np.sum(np.stack(list(self.visibility.values())), axis=0)
-
-
-@dataclass
-class CameraView:
-    """The camera that bounds a frame's labels (KITTI): LiDAR -> pixel projection, image size, DontCare boxes.
-
-    ``projection @ [x, y, z, 1]`` of a LiDAR-frame point is ``(u * d, v * d, d)`` with ``(u, v)`` the
-    pixel and ``d`` the depth along the optical axis (see :mod:`coff.geometry.camera`).
-    """
-
-    # (3, 4) float64: pixel ~ projection @ [x, y, z, 1] of a LiDAR-frame point (P2 @ R0_rect @ Tr_velo_to_cam)
-    projection: np.ndarray
-    image_size: tuple[int, int]  # (width, height) pixels
-    dontcare: np.ndarray  # (K, 4) float64 image boxes x1, y1, x2, y2 of the DontCare labels
-
-    def __post_init__(self):
-        self.projection = np.asarray(self.projection, dtype=np.float64)
-        if self.projection.shape != (3, 4):
-            raise ValueError(f"CameraView: projection must be 3x4, got {self.projection.shape}")
-        if not np.all(np.isfinite(self.projection)):
-            raise ValueError("CameraView: projection has non-finite values")
-        try:
-            width, height = (int(v) for v in self.image_size)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"CameraView: image_size must be (width, height), got {self.image_size!r}") from err
-        if width <= 0 or height <= 0:
-            raise ValueError(f"CameraView: image_size must be positive, got {self.image_size!r}")
-        self.image_size = (width, height)
-        dontcare = np.asarray(self.dontcare, dtype=np.float64)
-        self.dontcare = dontcare.reshape(-1, 4) if dontcare.size == 0 else dontcare
-        if self.dontcare.ndim != 2 or self.dontcare.shape[1] != 4:
-            raise ValueError(f"CameraView: dontcare must be (K, 4) x1, y1, x2, y2, got {self.dontcare.shape}")
 
 
 @dataclass

@@ -5,15 +5,15 @@ import argparse
 import time
 from pathlib import Path
 
-from coff.data.datasets import add_dataset_arguments
+from coff.data.datasets import add_dataset_arguments, resolve_split
 from coff.eval.records import GT_RULES
 
 
 def add_commands(subparsers) -> None:
     """Register eval, calibrate and demo."""
     p = subparsers.add_parser("eval", help="run every fusion method on a split; write metrics.json and report.md")
-    p.add_argument("--data", required=True, type=Path, help="OPV2V-layout root")
-    p.add_argument("--split", default="test")
+    p.add_argument("--data", required=True, type=Path, help="dataset root (OPV2V layout, V2V4Real, V2XSet or KITTI)")
+    p.add_argument("--split", help="split folder (default: test; KITTI: taken from the layout, training if present)")
     p.add_argument("--out", default=Path("report"), type=Path)
     p.add_argument("--predictions", type=Path,
                    help="score a folder of `coff detect` output (<scenario>/<timestamp>.json) instead of "
@@ -173,6 +173,7 @@ def _evaluate(args, data: Path, split: str, out: Path | None = None) -> dict:
 
 
 def cmd_eval(args) -> int:
+    args.data, args.split = resolve_split(args.data, args.split, args.format)
     if args.predictions is not None:
         from coff.eval.predictions import evaluate_predictions, predictions_table
 

@@ -9,11 +9,11 @@ from pathlib import Path
 from tqdm import tqdm
 
 from coff.data.datasets import add_dataset_arguments, dataset_from_args
-from coff.eval.experiments import EvalConfig
 from coff.fusion.config import FusionConfig
 from coff.fusion.pipeline import METHOD_WEIGHTS, METHODS, CooperativeInference, trained_alignment
 
-CACHE_SCORE_THRESHOLD = EvalConfig.cache_score_threshold  # the same detections coff eval scores
+# The detections coff eval caches and computes AP over (EvalConfig.cache_score_threshold, kept equal by a test).
+CACHE_SCORE_THRESHOLD = 0.05
 
 
 def add_commands(subparsers) -> None:

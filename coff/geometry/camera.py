@@ -1,7 +1,7 @@
 """LiDAR boxes seen through a camera: projection, 2D rects, field of view and DontCare (pure numpy).
 
 Used for KITTI, whose labels cover only the front camera's image (see
-:class:`coff.data.types.CameraView`).
+:class:`CameraView`).
 
 * **Projection**: ``projection`` is the (3, 4) LiDAR -> pixel matrix (KITTI: ``P2 @ R0_rect @
   Tr_velo_to_cam``).  ``projection @ [x, y, z, 1] = (u * d, v * d, d)``: ``(u, v)`` is the pixel
@@ -27,16 +27,46 @@ Used for KITTI, whose labels cover only the front camera's image (see
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 
 from coff.geometry.boxes import box_corners, check_boxes
 
-if TYPE_CHECKING:
-    from coff.data.types import CameraView
-
 NEAR_DEPTH = 0.1  # near clipping plane (depth units of the projection: metres for KITTI)
+
+
+@dataclass
+class CameraView:
+    """The camera that bounds a frame's labels (KITTI): LiDAR -> pixel projection, image size, DontCare boxes.
+
+    ``projection @ [x, y, z, 1]`` of a LiDAR-frame point is ``(u * d, v * d, d)`` with ``(u, v)`` the
+    pixel and ``d`` the depth along the optical axis (see the module docstring).
+    """
+
+    # (3, 4) float64: pixel ~ projection @ [x, y, z, 1] of a LiDAR-frame point (P2 @ R0_rect @ Tr_velo_to_cam)
+    projection: np.ndarray
+    image_size: tuple[int, int]  # (width, height) pixels
+    dontcare: np.ndarray  # (K, 4) float64 image boxes x1, y1, x2, y2 of the DontCare labels
+
+    def __post_init__(self):
+        self.projection = np.asarray(self.projection, dtype=np.float64)
+        if self.projection.shape != (3, 4):
+            raise ValueError(f"CameraView: projection must be 3x4, got {self.projection.shape}")
+        if not np.all(np.isfinite(self.projection)):
+            raise ValueError("CameraView: projection has non-finite values")
+        try:
+            width, height = (int(v) for v in self.image_size)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"CameraView: image_size must be (width, height), got {self.image_size!r}") from err
+        if width <= 0 or height <= 0:
+            raise ValueError(f"CameraView: image_size must be positive, got {self.image_size!r}")
+        self.image_size = (width, height)
+        dontcare = np.asarray(self.dontcare, dtype=np.float64)
+        self.dontcare = dontcare.reshape(-1, 4) if dontcare.size == 0 else dontcare
+        if self.dontcare.ndim != 2 or self.dontcare.shape[1] != 4:
+            raise ValueError(f"CameraView: dontcare must be (K, 4) x1, y1, x2, y2, got {self.dontcare.shape}")
+
 
 # The 12 edges of a box as corner index pairs (corner order of coff.geometry.boxes.box_corners:
 # bottom face 0-3, top face 4-7, corner k + 4 above corner k).
@@ -110,7 +140,7 @@ def clip_to_image(rects: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
     return np.clip(rects, 0.0, np.array([width, height, width, height], dtype=np.float64))
 
 
-def points_in_fov(points: np.ndarray, camera: "CameraView") -> np.ndarray:
+def points_in_fov(points: np.ndarray, camera: CameraView) -> np.ndarray:
     """(N,) points (LiDAR frame, >= 3 columns) that project inside the image with depth > 0."""
     pixels, depth = project_to_image(np.asarray(points)[:, :3].astype(np.float64), camera.projection)
     width, height = camera.image_size
@@ -118,7 +148,7 @@ def points_in_fov(points: np.ndarray, camera: "CameraView") -> np.ndarray:
         return (depth > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
 
 
-def boxes_in_fov(boxes: np.ndarray, camera: "CameraView") -> np.ndarray:
+def boxes_in_fov(boxes: np.ndarray, camera: CameraView) -> np.ndarray:
     """(N,) bool: centre depth > 0 and 2D rect overlapping the image (see the module docstring)."""
     boxes = check_boxes(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))
     if len(boxes) == 0:
@@ -149,7 +179,7 @@ def rect_overlap_fraction(rects: np.ndarray, others: np.ndarray) -> np.ndarray:
     return out
 
 
-def dontcare_ignored(boxes: np.ndarray, camera: "CameraView", min_overlap: float) -> np.ndarray:
+def dontcare_ignored(boxes: np.ndarray, camera: CameraView, min_overlap: float) -> np.ndarray:
     """(N,) bool: the box's image rect (clipped to the image) lies more than ``min_overlap`` of its
     own area inside some DontCare rect (see the module docstring).  No DontCare -> all False."""
     boxes = check_boxes(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))

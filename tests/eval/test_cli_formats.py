@@ -19,11 +19,12 @@ def _run(argv: list[str]) -> None:
 
 @pytest.fixture(scope="module")
 def direct_eval(format_roots, tmp_path_factory) -> dict:
-    """``coff eval`` on every format: {format: metrics.json}."""
+    """``coff eval`` on every format: {format: metrics.json}; KITTI by its root, the split from its layout."""
     out = {}
     for name, root in format_roots.items():
         report = tmp_path_factory.mktemp(f"eval_{name}")
-        _run(["eval", "--data", str(root), "--split", SPLIT[name], "--out", str(report), *EVAL_FLAGS])
+        where = ["--format", "kitti"] if name == "kitti" else ["--split", SPLIT[name]]
+        _run(["eval", "--data", str(root), *where, "--out", str(report), *EVAL_FLAGS])
         out[name] = json.loads((report / "metrics.json").read_text())
     return out
 
@@ -44,6 +45,14 @@ def test_show_detect_eval_run_on_every_format(name, format_roots, direct_eval, t
     assert 0 < metrics["methods"]["fcooper"]["all"]["all"]["ap"] <= 1
     if name == "kitti":  # single-agent data: the report says so instead of crediting cooperation
         assert any("No frame has a sender" in n for n in metrics["config"]["notes"])
+        assert metrics["config"]["split"] == "training"  # taken from ROOT/training
+
+
+def test_eval_of_a_folder_that_is_no_kitti_root_says_so_in_one_line(tmp_path, capsys):
+    (tmp_path / "training" / "label_2").mkdir(parents=True)  # no velodyne scans
+    assert main(["eval", "--data", str(tmp_path), "--format", "kitti", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("coff eval: error: ") and "not a KITTI root" in err and "\n" not in err
 
 
 @pytest.mark.parametrize("method", ["fcooper", "late", "early"])

@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from coff.data.types import AgentObservation, CameraView, CoopFrame, Detections, GroundTruth
+from coff.data.types import AgentObservation, CoopFrame, Detections, GroundTruth
 from coff.eval import metrics
 from coff.eval.camera_filter import camera_filtered
 from coff.eval.ground_truth import counted_gt
 from coff.eval.records import EvalConfig, FrameRecord, evaluate_records
+from coff.geometry.camera import CameraView
 from coff.geometry.grid import BEVGrid
 
 GRID = BEVGrid()  # x [0, 70.4], y [-40, 40], z [-3, 1]

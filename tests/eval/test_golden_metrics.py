@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from coff.channel.perturb import Perturbation
-from coff.data.types import AgentObservation, CameraView, CoopFrame, GroundTruth
+from coff.data.types import AgentObservation, CoopFrame, GroundTruth
 from coff.eval.experiments import run_experiments
 from coff.eval.protocols import WeightSet, paper_weights
 from coff.eval.records import EvalConfig
@@ -32,6 +32,7 @@ from coff.eval.summaries import summarize
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import DefenceConfig
 from coff.geometry.boxes import points_in_boxes, world_to_sensor_boxes
+from coff.geometry.camera import CameraView
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import invert, pose_to_matrix, transform_points
 from coff.model.config import ModelConfig

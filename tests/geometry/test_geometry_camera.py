@@ -3,9 +3,8 @@ import numpy as np
 import pytest
 from shapely.geometry import box as shapely_rect
 
-from coff.data.types import CameraView
 from coff.geometry.camera import (
-    NEAR_DEPTH, box_image_rects, boxes_in_fov, clip_to_image, dontcare_ignored, project_to_image,
+    NEAR_DEPTH, CameraView, box_image_rects, boxes_in_fov, clip_to_image, dontcare_ignored, project_to_image,
     rect_overlap_fraction,
 )
 from coff.geometry.boxes import box_corners
