@@ -61,7 +61,7 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 150
+  val_every: 100
   val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
