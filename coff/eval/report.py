@@ -262,8 +262,11 @@ def header_section(summary: dict) -> list[str]:
     table = weights_table(summary)
     lines += [table, ""] if table else []
     lines += [f"Matching: {cfg['eval']['iou'].upper()} IoU ≥ {cfg['iou_threshold']}, confidence ≥ "
-              f"{cfg['score_threshold']} for precision and recall; AP: {cfg['ap']}.", "", channel_note(cfg), ""]
-    return lines + [f"> Note: {note}" for note in cfg.get("notes", [])]
+              f"{cfg['score_threshold']} for precision and recall; AP: all-point VOC interpolation over every "
+              f"score ≥ {cfg['eval']['cache_score_threshold']:g}, the detections of the whole split sorted together.",
+              "", channel_note(cfg), ""]
+    notes = [f"> Note: {note}" for note in cfg.get("notes", [])]
+    return lines + (notes + [""] if notes else [])
 
 
 def _gt_rule_text(eval_cfg: dict) -> str:
@@ -283,7 +286,7 @@ def _senders_cell(counts: dict) -> str:
 
 def gt_section(summary: dict) -> list[str]:
     cfg, counts = summary["config"], summary["counts"]
-    lines = ["", "## Which ground truth counts", "", _gt_rule_text(cfg["eval"]),
+    lines = ["## Which ground truth counts", "", _gt_rule_text(cfg["eval"]),
              f"Near/far split at {cfg['eval']['near_far_m']:g} m from the receiver.", ""]
     rows = [[_row_label(summary, k), c["frames"], c.get("scenarios", ""), _senders_cell(c), c["in_range"], c["counted"],
              c["excluded_few_points"], c["near"], c["far"]] for k, c in counts.items() if c.get("frames")]

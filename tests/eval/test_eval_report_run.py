@@ -235,3 +235,27 @@ def test_calibration_on_cached_maps(detector, tmp_path):
     assert set(result.test) == {"ego", "fcooper", "paper", "calibrated"}
     loaded = FusionConfig.from_yaml(write_calibration(result, tmp_path / "calib.yaml"))
     assert (loaded.y, loaded.c1) == (result.search.best["y"], result.search.best["c1"])
+
+
+def test_report_header_says_in_words_which_weights_ran_each_method(tiny_run, tmp_path):
+    import copy
+
+    from coff.eval.report import write_report
+
+    _, summary, _, _ = tiny_run
+    summary = copy.deepcopy(summary)
+    summary["config"].update({
+        "protocol": "per-method", "method_weights": {"ego": "ego", "late": "ego", "coff": "coff"},
+        "weights": {"ego": {"source": "ego", "model_id": "pillars-1", "align": "features", "split": "backbone"},
+                    "coff": {"source": "runs/coff", "model_id": "pillars-2", "align": "points", "split": "extractor"}},
+        "perturbation": {"pose_noise": [0.4, 0.4], "pose_bias": [0.0, 0.0], "delay_ms": 100.0, "drop": 0.0,
+                         "attack": None, "seed": 3},
+        "defence": {"enabled": False}})
+    head = write_report(summary, {}, tmp_path).read_text().split("## Which ground truth counts")[0]
+    assert "{'" not in head and "Protocol `per-method`: every method runs on weights trained with its own" in head
+    assert "| `late` | `ego` | `pillars-1` | features | backbone |" in head
+    assert "| `coff` | `runs/coff` | `pillars-2` | points | extractor |" in head
+    assert "Channel: pose noise σ 0.4 m / 0.4°, delay 100 ms (seed 3). Receiver's defence: off." in head
+    assert "BEV IoU ≥ 0.5, confidence ≥ 0.5" in head and "every score ≥ 0.05" in head
+    summary["config"].pop("weights")
+    assert "Protocol `per-method`" in write_report(summary, {}, tmp_path).read_text()  # no table, no failure
