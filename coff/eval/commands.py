@@ -10,7 +10,12 @@ from coff.eval.records import GT_RULES
 
 
 def add_commands(subparsers) -> None:
-    """Register eval, calibrate and demo."""
+    """Register eval, calibrate, reproduce, robustness and demo."""
+    for add in (_add_eval, _add_calibrate, _add_reproduce, _add_robustness, _add_demo):
+        add(subparsers)
+
+
+def _add_eval(subparsers) -> None:
     p = subparsers.add_parser("eval", help="run every fusion method on a split; write metrics.json and report.md")
     p.add_argument("--data", required=True, type=Path, help="dataset root (OPV2V layout, V2V4Real, V2XSet or KITTI)")
     p.add_argument("--split", help="split folder (default: test; KITTI: taken from the layout, training if present)")
@@ -23,6 +28,8 @@ def add_commands(subparsers) -> None:
     _common(p)
     p.set_defaults(func=cmd_eval)
 
+
+def _add_calibrate(subparsers) -> None:
     p = subparsers.add_parser("calibrate", help="search CoFF's constants on the validation split")
     p.add_argument("--data", required=True, type=Path)
     p.add_argument("--weights", default="coff", help="the detector to calibrate on (default: the CoFF-trained one)")
@@ -41,6 +48,8 @@ def add_commands(subparsers) -> None:
     add_dataset_arguments(p)
     p.set_defaults(func=cmd_calibrate)
 
+
+def _add_reproduce(subparsers) -> None:
     p = subparsers.add_parser("reproduce", help="simulate the >= 300-frame test set, evaluate both protocols, "
                                                  "write the report with 95%% intervals")
     p.add_argument("--out", default=Path("report/reproduce"), type=Path)
@@ -54,6 +63,8 @@ def add_commands(subparsers) -> None:
     _common(p)
     p.set_defaults(func=cmd_reproduce)
 
+
+def _add_robustness(subparsers) -> None:
     p = subparsers.add_parser("robustness", help="AP against pose error, delay, loss, mixed sensors and attacks, "
                                                   "with and without the defence -> OUT/robustness.md")
     p.add_argument("--out", default=Path("report/robustness"), type=Path)
@@ -69,6 +80,8 @@ def add_commands(subparsers) -> None:
     _common(p)
     p.set_defaults(func=cmd_robustness)
 
+
+def _add_demo(subparsers) -> None:
     p = subparsers.add_parser("demo", help="simulate a small test set, run every method, write the report")
     p.add_argument("--out", default=Path("report"), type=Path)
     p.add_argument("--data", type=Path, help="where the demo set is simulated (default OUT/data)")
