@@ -20,13 +20,14 @@ run() {  # FUSION: one run, resumed when it has a checkpoint
   $COFF train --data "$DATA" --fusion "$1" --align "$ALIGN" --config "$CONFIG" --init "$INIT" \
     --out "$RUNS/$name" --steps "$STEPS" --threads 1 "${cache[@]}" "${again[@]}"
 }
+# CHAIN_A / CHAIN_B: the methods of each chain (one per core), in order
 if [ "$ALIGN" = points ]; then
-  chain_a() { run fcooper; run coff_noenh; }
-  chain_b() { run attfuse; run coff; }
+  CHAIN_A=${CHAIN_A:-fcooper coff_noenh}; CHAIN_B=${CHAIN_B:-coff attfuse}
 else
-  chain_a() { run fcooper; run coff_noenh; run ego; }
-  chain_b() { run attfuse; run coff; run early; }
+  CHAIN_A=${CHAIN_A:-fcooper coff_noenh ego}; CHAIN_B=${CHAIN_B:-attfuse coff early}
 fi
+chain_a() { for m in $CHAIN_A; do run "$m"; done; }
+chain_b() { for m in $CHAIN_B; do run "$m"; done; }
 chain_a > "$RUNS/chain_a_$ALIGN.log" 2>&1 &
 chain_b > "$RUNS/chain_b_$ALIGN.log" 2>&1 &
 wait
