@@ -46,7 +46,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 300
+  steps: 400
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -56,8 +56,8 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 200
-  val_frames: 24
+  val_every: 100
+  val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
   log_every: 10
@@ -66,19 +66,22 @@ train:
   intensity_jitter: 0.2
   gt_sampling: 6
   gt_bank_frames: 200
+  cache_gb: 5.0
+  init: 'fcooper@5f870d0 (extractor split, align points: 1,500 steps from scratch on simulator v1 + 1,000 on simulator v2)'
+  total_steps: 2900
 fusion:
-  s_mode: mean_l2
+  s_mode: relative
   t1: 0.15
   t2: 0.3
   c1: 1.2
   c2: 1.5
   x_max: 1.8
   y: 2.0
-  align: points
+  align: features
   resample: bilinear
   max_senders: 3
   comm_range_m: null
   nms_iou: 0.15
   max_boxes: 100
 method: coff_noenh
-weights_sha256: 57baf557f3f3dba4a25da960b5a60a79291838c6d781a0fd78f86711c6f579f1
+weights_sha256: 5430bd0513abd4a80b29c92812a4ffc5c3c26a43841974649aac15ec4bd9b38d

@@ -11,7 +11,7 @@ model:
     - 1.0
     cell: 0.4
     stride: 2
-  split: backbone
+  split: extractor
   extractor_channels: 64
   extractor_layers: 1
   absolute_xy: true
@@ -46,7 +46,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 500
+  steps: 400
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -56,8 +56,8 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 200
-  val_frames: 24
+  val_every: 100
+  val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
   log_every: 10
@@ -66,8 +66,11 @@ train:
   intensity_jitter: 0.2
   gt_sampling: 6
   gt_bank_frames: 200
+  cache_gb: 5.0
+  init: 'fcooper@5f870d0 (extractor split, align points: 1,500 steps from scratch on simulator v1 + 1,000 on simulator v2)'
+  total_steps: 2900
 fusion:
-  s_mode: mean_l2
+  s_mode: relative
   t1: 0.15
   t2: 0.3
   c1: 1.2
@@ -81,4 +84,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: early
-weights_sha256: b7ec4d8ec7970e951ee1b062ee8385481f1c051dd96c61999c72992a7364f78a
+weights_sha256: 0fff3caa8e8ea2f70017e907d319f8b9eda421cbe85f211540fca8aed39373ab
