@@ -34,7 +34,6 @@ def add_commands(subparsers) -> None:
 
     receiver = node_sub.add_parser("receiver", help="fuse the sender maps that arrive in time and detect")
     _common(receiver, default_listen=[DEFAULT_ENDPOINT], default_connect=[])
-    receiver.add_argument("--fusion", choices=("ego", "fcooper", "coff"), default="coff")
     receiver.add_argument("--trust", required=True, help="trust store: directory of <sender_id>.pem")
     receiver.add_argument("--out", required=True, help="writes predictions/<timestamp>.json and stats.jsonl")
     receiver.add_argument("--budget-ms", type=float, default=100.0, help="latency budget to wait for senders")
@@ -64,7 +63,12 @@ def _common(p: argparse.ArgumentParser, default_listen: list[str], default_conne
     p.add_argument("--connect", nargs="*", default=default_connect, help="Zenoh endpoints to connect to")
     p.add_argument("--key-expr", default=DEFAULT_KEY_TEMPLATE, help="key template with {scenario} and {cav}")
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
-    p.add_argument("--weights", default="maxout_features", help="detector weights name or checkpoint (trained with features alignment: the wire carries sender-frame maps)")
+    # every vehicle of the fleet runs the network of its fusion method; the wire carries sender-frame maps,
+    # so the shipped weights are those trained with `align: features` (docs/training.md)
+    p.add_argument("--fusion", choices=("ego", "fcooper", "coff", "attfuse"), default="coff",
+                   help="the fleet's fusion method (receiver: how it fuses; both: whose shipped weights run)")
+    p.add_argument("--weights", default=None,
+                   help="detector weights name or checkpoint (default: the shipped weights of --fusion)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--log-level", default="INFO")
 
@@ -81,6 +85,13 @@ def _logging(args) -> None:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+def _weights(args) -> str:
+    """--weights, or the shipped weights of the fleet's --fusion method."""
+    from coff.fusion.pipeline import METHOD_WEIGHTS
+
+    return args.weights or METHOD_WEIGHTS[args.fusion]
+
+
 def _sender(args) -> int:
     from coff.v2v.nodes import SenderConfig, run_sender
 
@@ -88,7 +99,7 @@ def _sender(args) -> int:
     run_sender(SenderConfig(
         data=args.data, split=args.split, scenario=args.scenario, cav=args.cav, key=args.key, rate=args.rate,
         encoding=args.encoding, compression=args.compression, listen=args.listen, connect=args.connect,
-        frames=args.frames, clock=args.clock, weights=args.weights, device=args.device,
+        frames=args.frames, clock=args.clock, weights=_weights(args), device=args.device,
         key_template=args.key_expr, wait_subscriber_s=args.wait_subscriber, allow_remote=args.allow_remote))
     return 0
 
@@ -103,7 +114,7 @@ def _receiver(args) -> int:
     n = run_receiver(ReceiverConfig(
         data=args.data, split=args.split, scenario=args.scenario, cav=args.cav, trust=args.trust, out=args.out,
         fusion=args.fusion, budget_ms=args.budget_ms, listen=args.listen, connect=args.connect,
-        frames=args.frames, clock=args.clock, weights=args.weights, device=args.device,
+        frames=args.frames, clock=args.clock, weights=_weights(args), device=args.device,
         score_threshold=args.score_threshold, key_template=args.key_expr, wait_senders=args.wait_senders,
         checks=checks, allow_remote=args.allow_remote, overwrite=args.overwrite,
         defence=DefenceConfig(enabled=args.defence == "on")))

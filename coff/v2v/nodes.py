@@ -39,7 +39,7 @@ log = logging.getLogger("coff.v2v.nodes")
 
 FRAME_PERIOD_NS = 100_000_000  # 10 Hz
 CLOCKS = ("wall", "frame")
-FUSIONS = ("ego", "fcooper", "coff")
+FUSIONS = ("ego", "fcooper", "coff", "attfuse")  # map-level strategies (coff.fusion.pipeline.MAP_METHODS)
 
 
 class Clock:
@@ -158,7 +158,7 @@ class SenderConfig:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     frames: int | None = None
     clock: str = "wall"
-    weights: str = "maxout_features"  # the wire carries sender-frame maps: weights trained with align "features"
+    weights: str = "coff"  # the wire carries sender-frame maps: weights trained with align "features"
     device: str = "cpu"
     key_template: str = DEFAULT_KEY_TEMPLATE
     wait_subscriber_s: float = 30.0  # replay starts once a receiver listens (or after this)
@@ -227,7 +227,7 @@ class ReceiverConfig:
     connect: list[str] = field(default_factory=list)
     frames: int | None = None
     clock: str = "wall"
-    weights: str = "maxout_features"  # the wire carries sender-frame maps: weights trained with align "features"
+    weights: str = "coff"  # the wire carries sender-frame maps: weights trained with align "features"
     device: str = "cpu"
     score_threshold: float = 0.1
     key_template: str = DEFAULT_KEY_TEMPLATE
