@@ -24,10 +24,14 @@ class FusionInfo:
     s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (1,) mean_l2 or (C,) per_channel
     x: np.ndarray = field(default_factory=lambda: np.zeros(0))  # same shape as s
     s_mode: str | None = None  # None for strategies without S (ego, fcooper)
+    x_scope: str | None = None  # CoFF only: "sender" (the paper) or "cell" (extension; s, x = overlap means)
 
     def to_json(self) -> dict:
-        return {"overlap_cells": self.overlap_cells, "overlap_fraction": round(self.overlap_fraction, 6),
-                "s_mode": self.s_mode, "s": np.round(self.s, 6).tolist(), "x": np.round(self.x, 6).tolist()}
+        out = {"overlap_cells": self.overlap_cells, "overlap_fraction": round(self.overlap_fraction, 6),
+               "s_mode": self.s_mode, "s": np.round(self.s, 6).tolist(), "x": np.round(self.x, 6).tolist()}
+        if self.x_scope == "cell":  # the paper's per-sender X keeps the record it always had
+            out["x_scope"] = "cell"
+        return out
 
 
 class FeatureFusion(Protocol):

@@ -3,7 +3,10 @@
 F1 = receiver features inside the overlap, F2 = warped sender features there, F3 = receiver
 features outside the overlap.  X enhances the sender's features according to how different they
 are from the receiver's (S) and how small the overlap is (A_o / A); Y enhances the whole map.
-The maths, the two readings of S and the multi-sender rule are in docs/fusion.md.
+The maths, the readings of S and the multi-sender rule are in docs/fusion.md.
+
+``x_scope: cell`` is an extension, not the paper's CoFF: S and A_o/A are measured in a window of
+``x_window`` cells around each overlap cell, so X is one value per cell (:func:`cell_enhancement_x`).
 """
 from __future__ import annotations
 
@@ -11,10 +14,11 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from coff.fusion.base import FeatureFusion, FusionInfo, check_fusion_inputs
-from coff.fusion.config import FusionConfig
+from coff.fusion.config import S_MODES, FusionConfig
 from coff.fusion.maxout import masked_max
 
 
@@ -55,15 +59,74 @@ def relative_difference(f1: Tensor, diff: Tensor) -> Tensor:
     return per_cell.mean().reshape(1)
 
 
-def enhancement_x(s: Tensor, overlap_fraction: float, cfg: FusionConfig) -> Tensor:
-    """The paper's piecewise X(S, A_o/A), element-wise over ``s``."""
+def enhancement_x(s: Tensor, overlap_fraction: float | Tensor, cfg: FusionConfig) -> Tensor:
+    """The paper's piecewise X(S, A_o/A), element-wise over ``s`` (and ``overlap_fraction`` if a tensor)."""
     ratio_term = s / overlap_fraction
     return torch.where(s < cfg.t1, ratio_term + cfg.c1,
                        torch.where(s < cfg.t2, ratio_term + cfg.c2, torch.full_like(s, cfg.x_max)))
 
 
+def box_sum(values: Tensor, window: int) -> Tensor:
+    """(K, H, W) -> (K, H, W) float64: the sum over the ``window`` x ``window`` cells centred on each cell.
+
+    Cells beyond the map count as 0.  An integral image, so the cost does not grow with the window;
+    float64 keeps the differences of large running sums exact to ~1e-12.
+    """
+    K, H, W = values.shape
+    radius = min(window // 2, max(H, W) - 1)  # a wider window adds only cells beyond the map
+    side = 2 * radius + 1
+    padded = F.pad(values.to(torch.float64), (radius + 1, radius, radius + 1, radius))  # (K, H+side, W+side)
+    integral = padded.cumsum(1).cumsum(2)  # integral[:, i, j] = sum of padded[:, :i+1, :j+1]
+    return (integral[:, side:, side:] - integral[:, :-side, side:]
+            - integral[:, side:, :-side] + integral[:, :-side, :-side])  # (K, H, W)
+
+
+@torch.no_grad()
+def cell_similarity(receiver: Tensor, sender: Tensor, mask: Tensor, s_mode: str,
+                    window: int) -> tuple[Tensor, Tensor]:
+    """Extension (``x_scope: cell``): S and A_o/A in the window around every cell, float64.
+
+    Returns (S, share): S is (1, H, W) for "relative" and "mean_l2", (C, H, W) for "per_channel";
+    share (1, H, W) is the part of the window's in-map cells that lie in the overlap.  Each is the
+    paper's formula restricted to the overlap cells of the window, so a window that covers the whole
+    map gives :func:`similarity` and A_o/A at every overlap cell.  Both are 0 outside the overlap.
+    """
+    if int(mask.sum()) == 0:
+        raise ValueError("cell_similarity: empty overlap")
+    if s_mode not in S_MODES:
+        raise ValueError(f"unknown s_mode {s_mode!r}")
+    inside = mask[None].to(torch.float64)  # (1, H, W)
+    f1, f2 = receiver.to(torch.float64), sender.to(torch.float64)
+    diff = (f1 - f2) * inside  # (C, H, W), 0 outside the overlap
+    cells = box_sum(inside, window).clamp_min(1.0)  # (1, H, W) overlap cells in each window (>= 1 on the overlap)
+    if s_mode == "per_channel":
+        s = box_sum(diff.square(), window).clamp_min(0.0).sqrt() / cells  # (C, H, W) ||F1_c - F2_c|| / A_o
+    else:
+        per_cell = diff.square().sum(dim=0, keepdim=True).sqrt()  # (1, H, W) ||F1 - F2||
+        if s_mode == "relative":
+            scale = f1.square().sum(dim=0, keepdim=True).sqrt() + f2.square().sum(dim=0, keepdim=True).sqrt()
+            per_cell = torch.where(scale > 0, per_cell / scale.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
+        s = box_sum(per_cell * inside, window) / cells  # (1, H, W) mean over the window's overlap cells
+    share = cells / box_sum(torch.ones_like(inside), window)  # (1, H, W) A_o / A in the window
+    return s * inside, share * inside
+
+
+@torch.no_grad()
+def cell_enhancement_x(receiver: Tensor, sender: Tensor, mask: Tensor, cfg: FusionConfig) -> tuple[Tensor, Tensor]:
+    """Extension (``x_scope: cell``): (X, S) per cell, (1|C, H, W) float64, from the window's S and A_o/A.
+
+    X is the paper's piecewise rule applied cell by cell; outside the overlap X is 0 (never used).
+    """
+    s, share = cell_similarity(receiver, sender, mask, cfg.s_mode, cfg.x_window)
+    x = enhancement_x(s, share.clamp_min(torch.finfo(torch.float64).tiny), cfg)
+    return torch.where(mask[None], x, 0.0), s
+
+
 class CoFFFusion(FeatureFusion):
-    """CoFF fusion with Y = ``cfg.y`` (``coff``) or Y = 1 (``coff_noenh``, enhance=False)."""
+    """CoFF fusion with Y = ``cfg.y`` (``coff``) or Y = 1 (``coff_noenh``, enhance=False).
+
+    With ``cfg.x_scope == "cell"`` X is the per-cell extension, not the paper's one X per sender.
+    """
 
     def __init__(self, cfg: FusionConfig | None = None, enhance: bool = True):
         self.cfg = cfg or FusionConfig()
@@ -71,11 +134,21 @@ class CoFFFusion(FeatureFusion):
         self.name = "coff" if enhance else "coff_noenh"
 
     def sender_weight(self, receiver: Tensor, sender: Tensor, mask: Tensor) -> tuple[Tensor | None, FusionInfo]:
-        """X for one sender, shaped to broadcast over (C, H, W) (None if the overlap is empty)."""
+        """X for one sender, shaped to broadcast over (C, H, W) (None if the overlap is empty).
+
+        ``x_scope: cell``: X is (1|C, H, W); the info's S and X are their means over the overlap cells.
+        """
         cells = int(mask.sum())
-        info = FusionInfo(overlap_cells=cells, overlap_fraction=cells / mask.numel(), s_mode=self.cfg.s_mode)
+        info = FusionInfo(overlap_cells=cells, overlap_fraction=cells / mask.numel(), s_mode=self.cfg.s_mode,
+                          x_scope=self.cfg.x_scope)
         if cells == 0:
             return None, info
+        if self.cfg.x_scope == "cell":
+            x_cells, s_cells = cell_enhancement_x(receiver, sender, mask, self.cfg)  # (1|C, H, W)
+            inside = mask.reshape(-1).nonzero().squeeze(1)  # (A_o,)
+            info.s = s_cells.reshape(s_cells.shape[0], -1)[:, inside].mean(dim=1).cpu().numpy()
+            info.x = x_cells.reshape(x_cells.shape[0], -1)[:, inside].mean(dim=1).cpu().numpy()
+            return x_cells.to(receiver.dtype), info
         s = similarity(receiver, sender, mask, self.cfg.s_mode)  # (1,) or (C,)
         x = enhancement_x(s, info.overlap_fraction, self.cfg)
         info.s, info.x = s.cpu().numpy().astype(np.float64), x.cpu().numpy().astype(np.float64)

@@ -10,6 +10,7 @@ import yaml
 from coff.data.errors import DataError, build_dataclass
 
 S_MODES = ("relative", "mean_l2", "per_channel")
+X_SCOPES = ("sender", "cell")
 ALIGNMENTS = ("features", "points")
 RESAMPLING = ("bilinear", "nearest")
 
@@ -28,6 +29,11 @@ class FusionConfig:
     c2: float = 1.5  # X = S / (A_o/A) + c2 when t1 <= S < t2
     x_max: float = 1.8  # X when S >= t2
     y: float = 2.0  # Y, multiplies the whole fused map (coff_noenh uses 1)
+    # Where X is measured (docs/fusion.md, "Extension, not the paper's CoFF: X per cell"): "sender" =
+    # the paper, one X per sender over its whole overlap; "cell" = an extension, not the paper's CoFF:
+    # S and A_o/A in the x_window x x_window cells around each overlap cell, one X per cell.
+    x_scope: str = "sender"
+    x_window: int = 9  # odd side of the window in map cells (x_scope: cell only)
     # How a sender's view reaches the receiver grid (docs/fusion.md, "Alignment"): "features" warps the
     # map the sender encoded in its own frame; "points" (OpenCOOD's way) has the sender move its points
     # into the receiver frame and encode them there, so no map is rotated or resampled.
@@ -49,6 +55,12 @@ class FusionConfig:
         if self.y <= 0 or self.x_max <= 0:
             raise ValueError(f"FusionConfig: y and x_max must be > 0 (they scale feature maps), got y={self.y}, "
                              f"x_max={self.x_max}")
+        if self.x_scope not in X_SCOPES:
+            raise ValueError(f"FusionConfig.x_scope must be one of {X_SCOPES}, got {self.x_scope!r}")
+        if isinstance(self.x_window, bool) or not isinstance(self.x_window, int) or self.x_window < 1 \
+                or self.x_window % 2 == 0:
+            raise ValueError(f"FusionConfig.x_window must be an odd integer >= 1 (a window centred on the cell), "
+                             f"got {self.x_window!r}")
         if self.comm_range_m is not None and not self.comm_range_m > 0:
             raise ValueError(f"FusionConfig.comm_range_m must be > 0 or null, got {self.comm_range_m}")
         if self.max_boxes < 1:

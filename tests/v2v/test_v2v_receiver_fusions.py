@@ -1,0 +1,106 @@
+"""The V2V receiver's fusion choices: every map-level strategy, AttFuse included, without a network."""
+import argparse
+import json
+import queue
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from coff.cli import build_parser
+from coff.fusion.config import FusionConfig
+from coff.fusion.defence import DefenceConfig
+from coff.fusion.pipeline import MAP_METHODS, fuse_maps
+from coff.geometry.grid import BEVGrid
+from coff.geometry.transforms import pose_to_matrix, sender_to_receiver
+from coff.model.config import ModelConfig
+from coff.model.detector import CooperativeDetector
+from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec
+from coff.v2v.keys import TrustStore, generate_keys, load_private_key
+from coff.v2v.message import encode_message
+from coff.v2v.nodes import FUSIONS, Clock, FrameInbox, ReceiverConfig, _receive_frame
+from coff.v2v.transport import Liveliness, Received, data_key
+
+GRID = BEVGrid(x_range=(0.0, 25.6), y_range=(-12.8, 12.8), z_range=(-3.0, 1.0), cell=0.8, stride=2)
+SCENARIO, RECEIVER, SENDER, STAMP = "town", 10, 11, "000068"
+SENDER_POSE = (6.0, 2.0, 0.0, 0.0, 15.0, 0.0)  # x, y, z, roll, yaw, pitch (degrees)
+
+
+def _config(tmp_path, fusion: str) -> ReceiverConfig:
+    return ReceiverConfig(data=str(tmp_path), split="test", scenario=SCENARIO, cav=RECEIVER, trust=str(tmp_path),
+                          out=str(tmp_path), fusion=fusion, defence=DefenceConfig(enabled=False),
+                          score_threshold=0.005)  # low enough that the untrained detector returns boxes
+
+
+def test_every_receiver_fusion_is_a_map_strategy_and_attfuse_is_one(tmp_path):
+    assert "attfuse" in FUSIONS and set(FUSIONS) <= set(MAP_METHODS)
+    for fusion in FUSIONS:
+        assert _config(tmp_path, fusion).fusion == fusion
+    with pytest.raises(ValueError, match="fusion must be one of"):
+        _config(tmp_path, "late")  # box level: the wire carries maps
+
+
+def _subcommand(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[name]
+
+
+def test_cli_fusion_choices_are_the_nodes():
+    receiver = _subcommand(_subcommand(build_parser(), "node"), "receiver")
+    assert next(a.choices for a in receiver._actions if "--fusion" in a.option_strings) == FUSIONS
+    base = ["node", "receiver", "--data", "d", "--scenario", "s", "--cav", "1", "--trust", "t", "--out", "o"]
+    for fusion in FUSIONS:
+        assert build_parser().parse_args(base + ["--fusion", fusion]).fusion == fusion
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(base + ["--fusion", "late"])
+
+
+class _OneMessage(Liveliness):
+    """A transport whose inbox already holds the sender's message."""
+
+    def __init__(self, data: bytes):
+        super().__init__()
+        self.inbox: queue.Queue[Received] = queue.Queue()
+        self.inbox.put(Received(data_key(SCENARIO, SENDER), data, time.time_ns()))
+
+
+def _cloud(seed: int, offset) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    cars = [rng.uniform(-1, 1, (80, 3)) * (2.1, 0.9, 0.7) + (x, y, -0.9) for x, y in ((8, -3), (15, 4), (20, -6))]
+    xyz = np.concatenate(cars) - np.asarray(offset)
+    return np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32)
+
+
+def test_receiver_fuses_an_arrived_map_with_attfuse(tmp_path, one_thread):
+    torch.manual_seed(0)
+    detector = CooperativeDetector(ModelConfig(grid=GRID, pfn_channels=8, block1_channels=16, block1_layers=1,
+                                               block2_channels=16, block2_layers=1, channels=32)).eval()
+    key = load_private_key(generate_keys([SENDER], tmp_path / "keys")[SENDER])
+    receiver_pose = pose_to_matrix([0, 0, 0, 0, 0, 0])
+    receiver = SimpleNamespace(points=_cloud(0, (0, 0, 0)), pose=receiver_pose)
+    with torch.no_grad():
+        sender_map = detector.encode(torch.from_numpy(_cloud(1, SENDER_POSE[:3])))  # (C, H, W), the sender's frame
+    message = encode_message(sender_map, sender=SENDER, seq=1, gen_ns=0, scenario=SCENARIO, frame=STAMP,
+                             pose=SENDER_POSE, grid=GRID, model=str(detector.model_id), encoding="dense32",
+                             private_key=key)
+    cfg = _config(tmp_path, "attfuse")
+    (tmp_path / "predictions").mkdir()
+    checker = MessageChecker(TrustStore.from_dir(tmp_path / "keys" / "trust"), ReceiverSpec.of_detector(detector),
+                             CheckConfig(value_bound=1e6))
+    inbox = FrameInbox(_OneMessage(message), checker, data_key(SCENARIO, RECEIVER))
+    dataset = SimpleNamespace(agent=lambda scenario, cav, stamp: receiver)
+    stats = _receive_frame(cfg, detector, dataset, Clock("frame"), checker, inbox, 0, STAMP, None)
+    assert stats["fusion"] == "attfuse" and stats["senders_used"] == [SENDER] and stats["rejections"] == {}
+    # the same fusion offline, from the same maps
+    T = sender_to_receiver(pose_to_matrix(list(SENDER_POSE)), receiver_pose)
+    with torch.no_grad():
+        own_map = detector.encode(torch.from_numpy(receiver.points))
+        fused, _ = fuse_maps(own_map, [sender_map], [T], GRID, "attfuse", FusionConfig())
+        fcooper, _ = fuse_maps(own_map, [sender_map], [T], GRID, "fcooper", FusionConfig())
+        expected = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
+                                   nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes)[0]
+    assert not torch.equal(fused, fcooper)  # the sender changed the map, and not by a max
+    prediction = json.loads((tmp_path / "predictions" / f"{STAMP}.json").read_text())
+    assert prediction["fusion"] == "attfuse" and stats["boxes"] == len(expected) == len(prediction["scores"]) > 0
+    np.testing.assert_allclose(np.sort(prediction["scores"]), np.sort(expected.scores), atol=2e-5)
