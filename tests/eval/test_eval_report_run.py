@@ -133,7 +133,7 @@ def test_variants_and_studies_are_recorded(tiny_run):
     assert {"coff_y1", "coff_y3", "coff_per_channel", "fcooper_s1", "coff_s1", "coff_t1x0.5"} <= names
     assert "coff_s2" not in names  # one sender only
     assert set(summary["sensitivity"]["y"]) == {"Y=1", "Y=3"}
-    assert set(summary["s_distribution"]) == {"mean_l2", "per_channel"}
+    assert set(summary["s_distribution"]) == {"mean_l2", "per_channel", "relative"}  # every S reading
     assert summary["s_distribution"]["per_channel"]["S"]["n"] == 2 * 32  # one S per channel, per frame
     # Y = 1 is CoFF without enhancement: identical detections
     for r in run.records:
