@@ -16,7 +16,7 @@ from coff.eval.received import selected_senders
 from coff.eval.records import EvalConfig, FrameRecord, evaluate_records
 from coff.eval.report import main_table, write_outputs
 from coff.eval.summaries import improvement_pct, per_frame_improvement, s_distribution, summarize
-from coff.fusion.config import FusionConfig
+from coff.fusion.config import S_MODES, FusionConfig
 from coff.fusion.pipeline import METHODS
 from coff.geometry.boxes import points_in_boxes, world_to_sensor_boxes
 from coff.geometry.grid import BEVGrid

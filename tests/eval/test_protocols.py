@@ -3,10 +3,10 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from coff.eval.protocols import build_variants
+from coff.eval.protocols import build_variants, load_weight_set
 from coff.eval.records import EvalConfig
-from coff.eval.protocols import load_weight_set
 from coff.fusion.config import FusionConfig
+from coff.fusion.pipeline import METHOD_WEIGHTS
 from coff.model.config import save_config
 from coff.model.detector import CooperativeDetector
 from coff.train.synthetic import tiny_model_config
@@ -22,15 +22,16 @@ def _save(folder, align: str, seed: int):
 
 
 def test_per_method_uses_each_methods_weights_and_alignment(tmp_path):
-    for k, (name, align) in enumerate({"ego": "features", "early": "features", "fcooper": "points",
-                                       "coff_noenh": "points", "coff": "features"}.items()):
-        _save(tmp_path / name, align, k)
+    aligns = {"ego": "features", "early": "features", "fcooper": "points", "coff_noenh": "points", "coff": "features"}
+    names = sorted(set(METHOD_WEIGHTS.values()))  # one weights file per name (late runs on ego's)
+    aligns.update({name: "points" for name in names if name not in aligns})  # methods added since
+    for k, name in enumerate(names):
+        _save(tmp_path / name, aligns[name], k)
     weights, context = load_weight_set("per-method", weights_dir=tmp_path)
     assert weights.key("late") == "ego" and weights.key("coff") == "coff"
-    assert weights.align == {"ego": "features", "early": "features", "fcooper": "points",
-                             "coff_noenh": "points", "coff": "features"}
+    assert weights.align == {name: aligns[name] for name in names}
     ids = {k: d.model_id for k, d in weights.detectors.items()}
-    assert len(set(ids.values())) == 5  # five different detectors
+    assert len(set(ids.values())) == len(names)  # a different detector per weights file
     variants = {v.name: v for v in build_variants(FusionConfig(), EvalConfig(), weights)}
     assert variants["fcooper"].fusion.align == "points" and variants["fcooper"].weights == "fcooper"
     assert variants["coff_y3"].weights == "coff" and variants["fcooper_s1"].weights == "fcooper"
