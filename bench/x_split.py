@@ -31,6 +31,8 @@ Printed (markdown):
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import time
 from dataclasses import dataclass, field
 
@@ -73,6 +75,19 @@ class CellSamples:
     x: dict[str, list] = field(default_factory=lambda: {k: [] for k in CELL_KINDS})
     s: dict[str, list] = field(default_factory=lambda: {k: [] for k in CELL_KINDS})
     sender_means: list = field(default_factory=list)  # (mean X sender-only, mean X both) per sender with both
+
+
+def release_freed_memory() -> None:
+    """Give freed heap memory back to the OS (glibc's ``malloc_trim``; nothing elsewhere).
+
+    Each sender makes many float64 temporaries of 128 x 109 x 97 cells between the small arrays the
+    benchmark keeps, so the freed space stays in the heap: 4.9 GB resident after 30 frames without
+    this, 0.4 GB with it.
+    """
+    name = ctypes.util.find_library("c")
+    libc = ctypes.CDLL(name) if name else None
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
 
 
 def scenario_kind(name: str) -> str:
@@ -133,6 +148,7 @@ def measure(weights: str, dataset: OPV2VDataset, indices: list[int], align: str 
                         if kinds["sender_only"].any() and kinds["both"].any():
                             sample.sender_means.append((float(x_cells[kinds["sender_only"]].mean()),
                                                         float(x_cells[kinds["both"]].mean())))
+        release_freed_memory()
     return records, cells, align
 
 
