@@ -71,8 +71,8 @@ def _offline(world, stamp: str, senders: list[int], defence: bool = False):
     frame.agents = [by_id[world["cavs"][0]]] + [by_id[s] for s in senders]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        detector = load_detector("maxout_features")
-    dets = detect_frame(detector, frame, "coff", FusionConfig(), score_threshold=SCORE_THRESHOLD)
+        detector = load_detector("coff")  # what the nodes run by default: the shipped weights of --fusion coff
+    dets = detect_frame(detector, frame, "coff", FusionConfig(align="features"), score_threshold=SCORE_THRESHOLD)
     return filter_detections(dets, frame.agents[0].points, DefenceConfig())[0] if defence else dets
 
 
