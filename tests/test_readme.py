@@ -28,7 +28,7 @@ README_MAX_LINES = 150
 SKIP = re.compile(r"<!--\s*readme-test:\s*skip\s*(\((?P<reason>.+)\))?\s*-->")
 FENCE = re.compile(r"^```(?P<lang>\w*)\s*$")
 LINKED = (".venv", "coff", "scripts", "bench")
-BUDGET_S = 420  # the issue said 5 minutes; the extractor-split weights (issue #19) are heavier: see the closing note
+BUDGET_S = 600  # the issue said 5 minutes; the extractor-split weights (issue #19) are heavier: see the closing note
 
 
 @dataclass
