@@ -24,6 +24,7 @@ import sys
 import time
 
 import torch
+from torch.utils.data import Subset
 
 
 def build(data: str, split: str, frames: int, cache: bool):
@@ -37,9 +38,8 @@ def build(data: str, split: str, frames: int, cache: bool):
 
     model_cfg, train_cfg = load_config("coff/configs/unified.yaml")
     full = OPV2VDataset(data, split)
-    subset = [full._frames[i] for i in range(0, len(full), max(1, len(full) // frames))][:frames]
-    full._frames = subset  # the same frames every way of running
-    source = cached(full, max_gb=4.0) if cache else full
+    subset = Subset(full, list(range(0, len(full), max(1, len(full) // frames)))[:frames])  # the same frames every way
+    source = cached(subset, max_gb=4.0) if cache else subset
     torch.manual_seed(0)
     detector = CooperativeDetector(model_cfg)
     objective = FrameLoss(detector, "fcooper", FusionConfig(align="features"))

@@ -10,8 +10,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import yaml
-
+from coff.model.config import TrainConfig
 from coff.train.curves import last_quarter_gain, plot_ap_curves, read_metrics
 
 
@@ -22,13 +21,13 @@ def main(runs_dir: str, out: str, names: list[str]) -> None:
     print("|---|---|---|---|---|---|---|")
     for name, run in runs.items():
         train, val = read_metrics(run / "metrics.jsonl")
-        cfg = yaml.safe_load((run / "config.yaml").read_text())["train"]
-        planned, done = cfg["steps"], (train[-1]["step"] if train else 0)
+        cfg = TrainConfig.from_yaml(run / "config.yaml")
+        planned, done = cfg.steps, (train[-1]["step"] if train else 0)
         aps = [r["val_ap50"] for r in val if r.get("val_ap50") is not None]
         gain = last_quarter_gain(val, planned)
         verdict = "—" if gain != gain else ("yes" if gain < 1 else "no")
         first, last = (f"{100 * aps[0]:.1f}", f"{100 * aps[-1]:.1f}") if aps else ("—", "—")
-        print(f"| `{name}` | {done} ({planned}) | {cfg.get('total_steps')} | {first} | {last} | "
+        print(f"| `{name}` | {done} ({planned}) | {cfg.total_steps} | {first} | {last} | "
               f"{'—' if gain != gain else f'{gain:+.1f}'} | {verdict} |")
 
 

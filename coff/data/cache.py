@@ -59,11 +59,10 @@ class CachedFrames(Sequence):
 
 def frame_key(frames, index: int) -> str | None:
     """A stable key of frame ``index`` of an OPV2V-layout dataset (None for other sequences)."""
-    listing = getattr(frames, "_frames", None)
     split_dir = getattr(frames, "split_dir", None)
-    if listing is None or split_dir is None:
+    if not hasattr(frames, "frame_id") or split_dir is None:
         return None
-    scenario, timestamp = listing[index]
+    scenario, timestamp = frames.frame_id(index)
     stamp = (split_dir / scenario).stat().st_mtime_ns
     options = (getattr(frames, "max_senders", None), getattr(frames, "ego", None), getattr(frames, "flavour", None))
     text = f"{Path(split_dir).resolve()}|{scenario}|{timestamp}|{stamp}|{options}"

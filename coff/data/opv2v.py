@@ -386,10 +386,14 @@ class OPV2VDataset:
     def __len__(self) -> int:
         return len(self._frames)
 
-    def __getitem__(self, i: int) -> CoopFrame:
+    def frame_id(self, i: int) -> tuple[str, str]:
+        """(scenario, timestamp) of frame ``i``."""
         if not -len(self) <= i < len(self):
             raise IndexError(f"frame index {i} out of range for {len(self)} frames")
-        return self.frame(*self._frames[i])
+        return self._frames[i]
+
+    def __getitem__(self, i: int) -> CoopFrame:
+        return self.frame(*self.frame_id(i))
 
     def __iter__(self) -> Iterator[CoopFrame]:
         for scenario, stamp in self._frames:

@@ -38,7 +38,9 @@ def similarity(receiver: Tensor, sender: Tensor, mask: Tensor, s_mode: str) -> T
     cells = mask.reshape(-1).nonzero().squeeze(1)  # (A_o,) flat indices; index_select beats a 2-D bool index
     diff = (receiver - sender).reshape(receiver.shape[0], -1).index_select(1, cells)  # (C, A_o)
     if s_mode == "relative":
-        return relative_difference(receiver.reshape(receiver.shape[0], -1).index_select(1, cells), diff)
+        f1 = receiver.reshape(receiver.shape[0], -1).index_select(1, cells)
+        f2 = sender.reshape(sender.shape[0], -1).index_select(1, cells)
+        return relative_per_cell(f1, f2, diff).mean().reshape(1)  # (1,) mean over every overlap cell
     if s_mode == "mean_l2":
         return diff.square().sum(dim=0).sqrt().mean().reshape(1)  # (1,); faster than a dim-0 vector_norm
     if s_mode == "per_channel":
@@ -46,17 +48,17 @@ def similarity(receiver: Tensor, sender: Tensor, mask: Tensor, s_mode: str) -> T
     raise ValueError(f"unknown s_mode {s_mode!r}")
 
 
-def relative_difference(f1: Tensor, diff: Tensor) -> Tensor:
-    """(1,) mean over the overlap cells (columns) of ||F1 - F2|| / (||F1|| + ||F2||), 0 where both are 0.
+def relative_per_cell(f1: Tensor, f2: Tensor, diff: Tensor) -> Tensor:
+    """||F1 - F2|| / (||F1|| + ||F2||) per cell, 0 where both maps are empty; channels on dim 0.
 
-    ``f1`` and ``diff`` = F1 - F2 are (C, A_o).  Like the paper's ||F1 - F2|| / (W·H), the sum runs over
-    every overlap cell, so S is the share of the overlap where the sender's view differs from the
-    receiver's, each cell counted by how much it differs (1: only one map sees something there).
+    ``diff`` = F1 - F2, which the caller has already.  Like the paper's ||F1 - F2|| / (W·H), the
+    relative S averages this over every overlap cell, so S is the share of the overlap where the
+    sender's view differs from the receiver's, each cell counted by how much it differs (1: only one
+    map sees something there).  The result keeps dim 0 with size 1.
     """
-    distance = diff.square().sum(dim=0).sqrt()
-    scale = f1.square().sum(dim=0).sqrt() + (f1 - diff).square().sum(dim=0).sqrt()
-    per_cell = torch.where(scale > 0, distance / scale.clamp_min(torch.finfo(f1.dtype).tiny), 0.0)
-    return per_cell.mean().reshape(1)
+    distance = diff.square().sum(dim=0, keepdim=True).sqrt()
+    scale = f1.square().sum(dim=0, keepdim=True).sqrt() + f2.square().sum(dim=0, keepdim=True).sqrt()
+    return torch.where(scale > 0, distance / scale.clamp_min(torch.finfo(scale.dtype).tiny), 0.0)
 
 
 def enhancement_x(s: Tensor, overlap_fraction: float | Tensor, cfg: FusionConfig) -> Tensor:
@@ -102,10 +104,8 @@ def cell_similarity(receiver: Tensor, sender: Tensor, mask: Tensor, s_mode: str,
     if s_mode == "per_channel":
         s = box_sum(diff.square(), window).clamp_min(0.0).sqrt() / cells  # (C, H, W) ||F1_c - F2_c|| / A_o
     else:
-        per_cell = diff.square().sum(dim=0, keepdim=True).sqrt()  # (1, H, W) ||F1 - F2||
-        if s_mode == "relative":
-            scale = f1.square().sum(dim=0, keepdim=True).sqrt() + f2.square().sum(dim=0, keepdim=True).sqrt()
-            per_cell = torch.where(scale > 0, per_cell / scale.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
+        per_cell = (relative_per_cell(f1, f2, diff) if s_mode == "relative"
+                    else diff.square().sum(dim=0, keepdim=True).sqrt())  # (1, H, W)
         s = box_sum(per_cell * inside, window) / cells  # (1, H, W) mean over the window's overlap cells
     share = cells / box_sum(torch.ones_like(inside), window)  # (1, H, W) A_o / A in the window
     return s * inside, share * inside

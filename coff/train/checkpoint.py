@@ -10,6 +10,7 @@ it) is dropped with a warning when read.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -102,19 +103,15 @@ def recorded_steps(path: str | Path | None) -> int:
         return 0
     from coff.model.detector import resolve_weights
 
-    import yaml
-
     config = resolve_weights(path)[1]
     if not config.is_file():
         return 0
-    train = (yaml.safe_load(config.read_text()) or {}).get("train") or {}
-    return int(train.get("total_steps") or train.get("steps") or 0)
+    recorded = TrainConfig.from_yaml(config)
+    return int(recorded.total_steps or recorded.steps or 0)
 
 
 def with_history(train_cfg: TrainConfig, init: str | Path | None, steps: int) -> TrainConfig:
     """``train_cfg`` with the run's history recorded: ``init`` and the total steps since scratch."""
-    import dataclasses
-
     name = None if init is None else str(init)
     return dataclasses.replace(train_cfg, init=name, total_steps=recorded_steps(init) + steps)
 

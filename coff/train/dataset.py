@@ -115,17 +115,24 @@ def collate_frames(batch: list[CoopFrame]) -> list[CoopFrame]:
 
 
 def training_boxes(frame: CoopFrame, grid: BEVGrid, fusion: str, min_points: int = 1) -> np.ndarray:
-    """(M, 7) receiver-frame GT boxes to learn: centre inside the grid and seen by enough points.
+    """(M, 7) receiver-frame GT boxes ``fusion`` learns: ego only the cars its own cloud sees.
 
-    Cooperative methods count the points of any agent, ego training only the receiver's own
-    (a car nobody in view of the receiver cannot be learnt from its cloud alone).  Frames
-    without visibility information keep every box inside the grid.
+    A car nobody in view of the receiver cannot be learnt from its cloud alone; cooperative methods
+    count the points of any agent (:func:`seen_boxes`).
+    """
+    return seen_boxes(frame, grid, min_points, receiver_only=fusion == "ego")
+
+
+def seen_boxes(frame: CoopFrame, grid: BEVGrid, min_points: int = 1, receiver_only: bool = False) -> np.ndarray:
+    """(M, 7) float32 receiver-frame GT boxes with the centre inside the grid and >= ``min_points`` points
+    in any agent's cloud (``receiver_only``: in the receiver's).  Frames without visibility
+    information keep every box inside the grid.
     """
     boxes = frame.gt_in_receiver_frame()
     keep = grid.contains(boxes[:, :2]) if len(boxes) else np.zeros(0, dtype=bool)
     visibility = frame.gt.visibility
     if visibility and min_points > 0:
-        if fusion == "ego":
+        if receiver_only:
             seen = visibility.get(frame.receiver.cav_id, np.zeros(len(boxes), dtype=np.int64))
         else:
             ids = [a.cav_id for a in frame.agents if a.cav_id in visibility]

@@ -36,10 +36,8 @@ from coff.model.detector import CooperativeDetector
 from coff.model.device import resolve_device
 from coff.train import checkpoint as ckpt
 from coff.data.cache import cached
-from coff.train.dataset import Realism, TrainFrames, collate_frames, epoch_batches, training_boxes
+from coff.train.dataset import Realism, TrainFrames, collate_frames, epoch_batches, seen_boxes, training_boxes
 from coff.train.distributed import DistInfo, barrier, broadcast_buffers, init_from_env
-
-TRAINABLE_FUSIONS = TRAINABLE_METHODS
 
 
 def fused_map(detector: CooperativeDetector, frame: CoopFrame, fusion: str, fusion_cfg) -> Tensor:
@@ -157,8 +155,8 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
     is written). ``frame_cache``: a folder where read frames are kept for later runs
     (coff.data.cache). ``rank`` is ignored (spawn_local passes it); the process group comes from the
     environment.  Ctrl-C / SIGTERM: see the module docstring (raises TrainingInterrupted)."""
-    if fusion not in TRAINABLE_FUSIONS:
-        raise ValueError(f"--fusion must be one of {TRAINABLE_FUSIONS}, got {fusion!r}")
+    if fusion not in TRAINABLE_METHODS:
+        raise ValueError(f"--fusion must be one of {TRAINABLE_METHODS}, got {fusion!r}")
     if len(train_frames) == 0:
         raise ValueError("no training frames")
     out_dir = Path(out_dir)
@@ -356,7 +354,7 @@ def validate(detector: CooperativeDetector, frames: Sequence[CoopFrame], fusion:
     detector.eval()
     losses, scored = [], []
     for frame in tqdm(frames, desc="validate", unit="frame", leave=False, disable=not progress):
-        gt = training_boxes(frame, detector.cfg.grid, "fcooper", min_points)
+        gt = seen_boxes(frame, detector.cfg.grid, min_points)  # the cooperative rule, for every method
         out = detector.head(fused_map(detector, frame, fusion, fusion_cfg)[None])
         losses.append(float(detector.loss(out, [torch.from_numpy(gt)])["total"]))
         det = detector.decode(out, score_threshold=0.1, nms_iou=fusion_cfg.nms_iou,

@@ -65,6 +65,7 @@ def _common(p: argparse.ArgumentParser, default_listen: list[str], default_conne
     p.add_argument("--allow-remote", action="store_true", help="allow non-loopback endpoints")
     # every vehicle of the fleet runs the network of its fusion method; the wire carries sender-frame maps,
     # so the shipped weights are those trained with `align: features` (docs/training.md)
+    # coff.v2v.nodes.FUSIONS, written out so that parsing does not import the node runtime (a test compares)
     p.add_argument("--fusion", choices=("ego", "fcooper", "coff", "attfuse"), default="coff",
                    help="the fleet's fusion method (receiver: how it fuses; both: whose shipped weights run)")
     p.add_argument("--weights", default=None,
