@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from coff.data.opv2v import OPV2VDataset
+from coff.eval.records import KINDS, scenario_kind
 from coff.fusion.coff import cell_similarity, enhancement_x, similarity
 from coff.fusion.config import ALIGNMENTS, S_MODES, FusionConfig
 from coff.fusion.pipeline import (points_tensors, receiver_grid_views, select_senders, sender_clouds,
@@ -47,7 +48,6 @@ from coff.fusion.pipeline import (points_tensors, receiver_grid_views, select_se
 from coff.geometry.transforms import yaw_of
 from coff.model.detector import load_detector
 
-SCENARIOS = ("multilane", "intersection", "parking")
 HEADING_BINS = (0.0, 15.0, 45.0, 135.0, 180.01)  # |yaw difference|, degrees
 DISTANCE_BINS = (0.0, 10.0, 20.0, 30.0, np.inf)  # receiver–sender LiDAR distance in the ground plane, m
 OVERLAP_BINS = (0.0, 0.2, 0.3, 0.4, 1.01)  # A_o / A
@@ -88,11 +88,6 @@ def release_freed_memory() -> None:
     libc = ctypes.CDLL(name) if name else None
     if libc is not None and hasattr(libc, "malloc_trim"):
         libc.malloc_trim(0)
-
-
-def scenario_kind(name: str) -> str:
-    prefix = name.split("_", 1)[0]
-    return prefix if prefix in SCENARIOS else "other"
 
 
 def frame_indices(count: int, wanted: int) -> list[int]:
@@ -139,12 +134,13 @@ def measure(weights: str, dataset: OPV2VDataset, indices: list[int], align: str 
             for mode in S_MODES:
                 for window in windows:
                     s_cells, window_share = cell_similarity(receiver, sender_map, mask, mode, window)
+                    s_mean = s_cells.mean(dim=0)  # (H, W); channel mean
                     for area, shares in (("window", window_share), ("sender", share)):
                         x_cells = enhancement_x(s_cells, shares, cfg).mean(dim=0)  # (H, W); channel mean
                         sample = cells.setdefault((mode, window, area), CellSamples())
                         for kind, where in kinds.items():
                             sample.x[kind].append(x_cells[where].numpy())
-                            sample.s[kind].append(s_cells.mean(dim=0)[where].numpy())
+                            sample.s[kind].append(s_mean[where].numpy())
                         if kinds["sender_only"].any() and kinds["both"].any():
                             sample.sender_means.append((float(x_cells[kinds["sender_only"]].mean()),
                                                         float(x_cells[kinds["both"]].mean())))
@@ -298,7 +294,7 @@ def main() -> None:
     print("### S and X per s_mode\n")
     print(overall_table(runs, cfg) + "\n")
     print("### By scenario\n")
-    print(group_table(runs, cfg, "scenario", lambda r: r.scenario, SCENARIOS + ("other",)) + "\n")
+    print(group_table(runs, cfg, "scenario", lambda r: r.scenario, KINDS + ("other",)) + "\n")
     print("### By number of senders in the frame\n")
     print(group_table(runs, cfg, "senders in frame", lambda r: r.n_senders, (1, 2, 3)) + "\n")
     print("### By relative heading |Δyaw|\n")
