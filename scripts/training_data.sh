@@ -16,7 +16,7 @@ LIDARS=${LIDARS:-vlp16 hdl64}
 VAL_SCENES=${VAL_SCENES:-2}
 row() {  # KIND LIDAR SENDERS SCENES FRAMES SPLIT SEED
   local made
-  made=$(find "$OUT/$6" -maxdepth 1 -name "$1_$7_*" 2>/dev/null | wc -l)
+  made=$(find "$OUT/$6" -maxdepth 1 -name "$1_$7_*" 2>/dev/null | wc -l || true)  # no split folder yet: 0
   [ "$made" -ge "$4" ] && return 0
   $COFF simulate --scenario "$1" --lidar "$2" --senders "$3" --scenarios "$4" --frames "$5" --split "$6" \
     --seed "$7" --out "$OUT" $([ "$made" -gt 0 ] && echo --overwrite)

@@ -152,7 +152,8 @@ def fuse_frame_with_info(detector, frame: CoopFrame, method: str,
         return detector.encode(torch.from_numpy(merged).to(device)), []  # (C, H, W)
     clouds = [receiver.points] + sender_clouds(senders, transforms, detector.cfg.grid, cfg)
     maps = detector.encode_batch(points_tensors(clouds, device))  # (1 + K, C, H, W)
-    return fuse_maps(maps[0], list(maps[1:]), transforms, detector.cfg.grid, method, cfg)
+    received = detector.over_the_wire(maps[1:]) if senders else maps[1:]  # the codec's round trip, if any
+    return fuse_maps(maps[0], list(received), transforms, detector.cfg.grid, method, cfg)
 
 
 def fuse_frame(detector, frame: CoopFrame, method: str, cfg: FusionConfig) -> Tensor:

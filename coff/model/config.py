@@ -42,7 +42,10 @@ class ModelConfig:
     block2_channels: int = 128  # stride-4 block, upsampled back to the map
     block2_layers: int = 2
     up_channels: int = 64  # block2 after its transposed-conv upsampling
-    channels: int = 128  # the shared map's channels (what the wire carries)
+    channels: int = 128  # the shared map's channels (what the wire carries without a codec)
+    # learned 1x1 channel codec of the wire (coff.model.codec): senders send this many values per cell,
+    # trained in the loop; None sends the full ``channels``
+    wire_channels: int | None = None
     bn_momentum: float = 0.1  # BatchNorm running-stat update (short CPU runs need the fast 0.1)
     occupancy_dilation: int = 3  # max-pool kernel (map cells) of the non-empty-pillar mask
     anchor_size: tuple[float, float, float] = (3.9, 1.6, 1.56)  # l, w, h of a car
@@ -70,6 +73,9 @@ class ModelConfig:
             raise ValueError("ModelConfig: need 0 < neg_iou <= pos_iou <= 1")
         if self.split not in SPLITS:
             raise ValueError(f"ModelConfig.split must be one of {SPLITS}, got {self.split!r}")
+        if self.wire_channels is not None and not 1 <= self.wire_channels <= self.channels:
+            raise ValueError(f"ModelConfig.wire_channels must be in [1, channels={self.channels}] (or null: no "
+                             f"codec), got {self.wire_channels!r}")
         if self.occupancy_dilation < 1 or self.occupancy_dilation % 2 == 0:
             raise ValueError("ModelConfig.occupancy_dilation must be an odd number >= 1")
 
@@ -82,6 +88,8 @@ class ModelConfig:
         out["grid"] = self.grid.to_dict()
         out["anchor_size"] = list(self.anchor_size)
         out["anchor_rotations"] = list(self.anchor_rotations)
+        if self.wire_channels is None:  # absent, as in every config written before the codec: same model_id
+            del out["wire_channels"]
         return out
 
     @classmethod
@@ -131,6 +139,10 @@ class TrainConfig:
     gt_sampling: int = 0  # objects pasted per frame by GT sampling (SECOND copy-paste)
     gt_bank_frames: int = 200  # training frames, evenly spaced over the set, the GT-sampling bank is cut from
     cache_gb: float = 0.0  # keep read frames in memory up to this many GB of points (0: read every time)
+    # top-level detector modules kept as they are (weights and BatchNorm statistics), e.g. the extractor
+    # (voxelizer, encoder, backbone) while a wire codec and the RPN learn
+    freeze: tuple[str, ...] = ()
+    codec_pca_frames: int = 16  # training frames whose maps a fresh codec's PCA start is fitted on
     # records, written by the loop into the run's config.yaml: what the run started from, and the
     # optimiser steps of its whole history (the init's total plus this run's), so budgets compare
     init: str | None = None

@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from coff.data.types import Detections
 from coff.model.backbone import BEVBackbone, MultiScaleBlocks, PillarExtractor
+from coff.model.codec import ChannelCodec
 from coff.model.config import ModelConfig
 from coff.model.encoder import PillarEncoder
 from coff.model.head import AnchorHead, HeadOutput
@@ -48,6 +49,7 @@ class CooperativeDetector(nn.Module):
             self.rpn = MultiScaleBlocks(self.backbone.out_channels, 1, cfg.block1_channels, cfg.block1_layers,
                                         cfg.block2_channels, cfg.block2_layers, cfg.up_channels, cfg.channels,
                                         cfg.bn_momentum)
+        self.codec = ChannelCodec(cfg.channels, cfg.wire_channels) if cfg.wire_channels else None
         head_in = self.rpn.out_channels if self.rpn is not None else self.backbone.out_channels
         self.anchor_head = AnchorHead(head_in, cfg)
         self.weights_version = "init"  # set by load_detector to the weights file's hash
@@ -67,6 +69,10 @@ class CooperativeDetector(nn.Module):
         pillars = self.voxelizer(points_list)
         pseudo_image = self.encoder(pillars)  # (B, C_pfn, ny, nx)
         return self.backbone(pseudo_image, pillars.occupied)  # (B, C, H, W)
+
+    def over_the_wire(self, sender_maps: Tensor) -> Tensor:
+        """(K, C, H, W) sender maps as a receiver gets them back: through the codec when there is one."""
+        return sender_maps if self.codec is None else self.codec(sender_maps)
 
     def head(self, fused: Tensor) -> HeadOutput:
         """fused (B, 128, H, W) -> raw head maps (through the RPN first with split "extractor")."""

@@ -86,15 +86,24 @@ def load_checkpoint(out_dir: Path, model: nn.Module, optimizer=None, scheduler=N
     return state
 
 
-def load_weights(path: str | Path, model: nn.Module) -> None:
-    """Initialise from another run's weights (a checkpoint dir or a .safetensors file)."""
+def load_weights(path: str | Path, model: nn.Module) -> bool:
+    """Initialise from another run's weights (a checkpoint dir or a .safetensors file).
+
+    Weights without a wire codec may start a model that has one: the codec is left to the caller
+    (its PCA start).  Returns whether the codec still needs that start.
+    """
     from coff.model.detector import resolve_weights
 
     file, config = resolve_weights(path)
     if not file.is_file():
         raise FileNotFoundError(f"--init weights not found: {file}")
     tensors = read_tensors(file, config if config.is_file() else None, str(next(model.parameters()).device))
+    codec = getattr(model, "codec", None)
+    fresh_codec = codec is not None and not any(k.startswith("codec.") for k in tensors)
+    if fresh_codec:
+        tensors = {**tensors, **{f"codec.{k}": v for k, v in codec.state_dict().items()}}
     load_tensors(model, tensors, file)
+    return fresh_codec
 
 
 def recorded_steps(path: str | Path | None) -> int:

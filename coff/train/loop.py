@@ -14,6 +14,7 @@ all-reduce) on whether to save or stop, so they all stop at the same step; rank 
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
 import random
@@ -38,6 +39,8 @@ from coff.train import checkpoint as ckpt
 from coff.data.cache import cached
 from coff.train.dataset import Realism, TrainFrames, collate_frames, epoch_batches, seen_boxes, training_boxes
 from coff.train.distributed import DistInfo, barrier, broadcast_buffers, init_from_env
+
+log = logging.getLogger("coff.train.loop")
 
 
 def fused_map(detector: CooperativeDetector, frame: CoopFrame, fusion: str, fusion_cfg) -> Tensor:
@@ -171,14 +174,18 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
 
     seed_everything(train_cfg.seed)
     detector = CooperativeDetector(model_cfg).to(device)
+    fresh_codec = detector.codec is not None and not resume
     if init is not None:
-        ckpt.load_weights(init, detector)
+        fresh_codec = ckpt.load_weights(init, detector) and not resume
+    if fresh_codec:
+        fit_codec(detector, train_frames, train_cfg.codec_pca_frames)
+    frozen = freeze(detector, train_cfg.freeze)
     objective = FrameLoss(detector, fusion, fusion_cfg, train_cfg.min_points)
     step_module: nn.Module = objective
     if info.enabled:
         step_module = nn.parallel.DistributedDataParallel(
             objective, device_ids=[device.index] if device.type == "cuda" else None)
-    optimizer = torch.optim.AdamW(detector.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    optimizer = torch.optim.AdamW([p for p in detector.parameters() if p.requires_grad], lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
 
     train_frames = cached(train_frames, train_cfg.cache_gb, frame_cache)
     if val_frames:
@@ -235,6 +242,8 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
                     # what a hard interrupt in the forward pass must undo: BatchNorm statistics (and RNG)
                     buffers, rng, phase = [b.detach().clone() for b in detector.buffers()], ckpt.rng_state(), "forward"
                     detector.train()
+                    for module in frozen:  # their BatchNorm statistics stay as trained
+                        module.eval()
                     losses = step_module(frames)
                     if not torch.isfinite(losses["total"]):
                         raise FloatingPointError(f"non-finite loss at step {step} (frames "
@@ -284,6 +293,32 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
         bar.close()
     result.step, result.detector = step, detector
     return result
+
+
+def freeze(detector: CooperativeDetector, names: Sequence[str]) -> list[nn.Module]:
+    """Keep the named top-level modules fixed (no gradient; eval mode in every step); returns them."""
+    modules = dict(detector.named_children())
+    unknown = [n for n in names if n not in modules or modules[n] is None]
+    if unknown:
+        raise ValueError(f"train.freeze: no detector module {unknown} (modules: {sorted(n for n, m in modules.items() if m is not None)})")
+    for name in names:
+        modules[name].requires_grad_(False)
+    return [modules[n] for n in names]
+
+
+@torch.no_grad()
+def fit_codec(detector: CooperativeDetector, frames: Sequence[CoopFrame], n_frames: int) -> float:
+    """PCA start of a fresh wire codec, on the maps of every agent of ``n_frames`` evenly spaced frames."""
+    picks = np.linspace(0, len(frames) - 1, min(n_frames, len(frames))).astype(int)
+    was_training = detector.training
+    detector.eval()
+    maps = torch.cat([detector.encode_batch([np.ascontiguousarray(a.points, dtype=np.float32) for a in frames[int(i)].agents])
+                      for i in picks])  # (N_agents, C, H, W)
+    detector.train(was_training)
+    kept = detector.codec.fit_pca(maps)
+    log.info("codec PCA start on %d maps: %d of %d channels keep %.1f %% of the variance", len(maps),
+             detector.codec.wire_channels, detector.codec.channels, 100 * kept)
+    return kept
 
 
 def validate_into(out_dir: Path, detector, val_frames, step: int, fusion: str, fusion_cfg, train_cfg: TrainConfig,
