@@ -36,7 +36,9 @@ def add_commands(subparsers) -> None:
     _common(receiver, default_listen=[DEFAULT_ENDPOINT], default_connect=[])
     receiver.add_argument("--trust", required=True, help="trust store: directory of <sender_id>.pem")
     receiver.add_argument("--out", required=True, help="writes predictions/<timestamp>.json and stats.jsonl")
-    receiver.add_argument("--budget-ms", type=float, default=100.0, help="latency budget to wait for senders")
+    receiver.add_argument("--budget-ms", type=float, default=60.0,
+                          help="deadline after capture: later messages are dropped for the frame (the rest of "
+                               "the 100 ms frame is the receiver's own fusion and head)")
     receiver.add_argument("--window-ms", type=float, default=200.0, help="oldest accepted message age")
     receiver.add_argument("--future-ms", type=float, default=40.0, help="accepted clock skew ahead of now")
     receiver.add_argument("--range-m", type=float, default=70.0, help="plausible sender distance")
@@ -48,6 +50,12 @@ def add_commands(subparsers) -> None:
                           help="drop senders whose map is no LiDAR scan and boxes the receiver's rays see through")
     receiver.add_argument("--wait-senders", type=int, default=0,
                           help="lock-step start: wait until this many senders are alive")
+    # the link model (coff.v2v.link) is off unless one of these is given; the others keep their defaults
+    receiver.add_argument("--link-mbps", type=float, default=None,
+                          help="model one shared channel of this rate between the senders and this receiver "
+                               "(default with any --link-* flag: 27)")
+    receiver.add_argument("--link-delay-ms", type=float, default=None, help="link model: delay after serialisation")
+    receiver.add_argument("--link-loss", type=float, default=None, help="link model: probability a message is lost")
     receiver.set_defaults(func=_receiver)
 
 
@@ -105,10 +113,20 @@ def _sender(args) -> int:
     return 0
 
 
+def _link(args):
+    """The link model of the --link-* flags, or None when none is given (a bad value: ValueError naming it)."""
+    from coff.v2v.link import LinkModel
+
+    given = {name: value for name, value in (("rate_mbps", args.link_mbps), ("delay_ms", args.link_delay_ms),
+                                             ("loss", args.link_loss)) if value is not None}
+    return LinkModel(**given) if given else None
+
+
 def _receiver(args) -> int:
     from coff.v2v.checks import CheckConfig
     from coff.v2v.nodes import ReceiverConfig, run_receiver
 
+    link = _link(args)  # before the logging set-up and anything slow
     _logging(args)
     checks = CheckConfig(window_ms=args.window_ms, future_ms=args.future_ms, max_range_m=args.range_m,
                          value_bound=args.value_bound)
@@ -118,6 +136,6 @@ def _receiver(args) -> int:
         frames=args.frames, clock=args.clock, weights=_weights(args), device=args.device,
         score_threshold=args.score_threshold, key_template=args.key_expr, wait_senders=args.wait_senders,
         checks=checks, allow_remote=args.allow_remote, overwrite=args.overwrite,
-        defence=DefenceConfig(enabled=args.defence == "on")))
+        defence=DefenceConfig(enabled=args.defence == "on"), link=link))
     print(f"receiver processed {n} frames; stats in {args.out}/stats.jsonl")
     return 0

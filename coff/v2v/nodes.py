@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -22,17 +21,17 @@ from tqdm import tqdm
 
 from coff.data.errors import DataError
 from coff.data.opv2v import OPV2VDataset
-from coff.data.types import AgentObservation
+from coff.data.types import AgentObservation, Detections
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_refuted
-from coff.fusion.pipeline import fuse_maps, receiver_grid_views
-from coff.fusion.warp import coverage_masks
+from coff.fusion.pipeline import build_fusion, receiver_grid_views
 from coff.geometry.transforms import matrix_to_pose, pose_to_matrix, sender_to_receiver
 from coff.model.detector import load_detector
-from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
+from coff.v2v.checks import Accepted, CheckConfig, MessageChecker, ReceiverSpec, feature_bound
 from coff.v2v.keys import TrustStore, load_private_key
-from coff.v2v.message import (DEFAULT_COMPRESSION, DEFAULT_ENCODING, Rejected, encode_message,
-                              parse_envelope)
+from coff.v2v.message import DEFAULT_COMPRESSION, DEFAULT_ENCODING, encode_message
+from coff.v2v.inbox import FrameInbox, FrameMessages, _sender_id, _sender_order  # noqa: F401 (FrameInbox: nodes API)
+from coff.v2v.link import LinkModel
 from coff.v2v.transport import DEFAULT_KEY_TEMPLATE, Received, Transport, check_endpoints, data_key
 
 log = logging.getLogger("coff.v2v.nodes")
@@ -222,7 +221,9 @@ class ReceiverConfig:
     trust: str  # directory of <sender_id>.pem
     out: str
     fusion: str = "coff"
-    budget_ms: float = 100.0
+    # the late rule's deadline after capture; the rest of the 100 ms frame is for the receiver's own
+    # verify + warp + fusion + RPN + NMS (docs/v2v.md, bench/receiver.py)
+    budget_ms: float = 60.0
     listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = field(default_factory=list)
     frames: int | None = None
@@ -239,87 +240,15 @@ class ReceiverConfig:
     allow_remote: bool = False
     overwrite: bool = False  # replace the stats and predictions of an earlier run in ``out``
     defence: DefenceConfig = field(default_factory=DefenceConfig)  # plausibility of what signed senders say
+    link: LinkModel | None = None  # a modelled channel between the senders and this receiver (coff.v2v.link)
+    parallel_verify: bool = True  # decode + verify the messages in a worker while the own cloud is encoded
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
+        if not 0 <= self.budget_ms < float("inf"):
+            raise ValueError(f"--budget-ms {self.budget_ms}: expected a finite deadline >= 0 ms after capture")
         Clock(self.clock)
-
-
-class FrameInbox:
-    """Sorts arriving messages by frame timestamp so each frame takes only its own maps.
-
-    ``transport`` is anything with ``inbox`` (a queue of :class:`Received`) and the
-    :class:`~coff.v2v.transport.Liveliness` sets; ``known`` are the sender keys expected from the
-    start (the dataset's other cavs).
-    """
-
-    def __init__(self, transport: Transport, checker: MessageChecker, own_key: str, known=()):
-        self.transport, self.checker, self.own_key = transport, checker, own_key
-        self.known: set[str] = set(known) - {own_key}
-        self.heard: set[str] = set()  # keys that delivered a well-formed message at least once
-        self.pending: dict[str, list[Received]] = {}
-        self.done: set[str] = set()
-        self.late = 0
-
-    def _file(self, item: Received, receiver_pose: np.ndarray) -> None:
-        if item.key == self.own_key:
-            return
-        try:
-            frame = parse_envelope(item.data, self.checker.cfg.limits).header.frame
-        except Rejected:
-            self.checker.accept(item.data, 0, receiver_pose)  # counted and logged under its reason
-            return
-        self.heard.add(item.key)
-        if frame in self.done:
-            self.late += 1
-            log.warning("message from %s for frame %s arrived after that frame was done", item.key, frame)
-            return
-        self.pending.setdefault(frame, []).append(item)
-
-    def collect(self, frame: str, deadline: float, wait: bool, receiver_pose: np.ndarray) -> list[Received]:
-        """Messages for ``frame``; waits until every live sender delivered or ``deadline`` passes."""
-        while True:
-            try:
-                while True:
-                    self._file(self.transport.inbox.get_nowait(), receiver_pose)
-            except queue.Empty:
-                pass
-            have = {m.key for m in self.pending.get(frame, [])}
-            with self.transport.alive_changed:
-                expected = self.transport.alive - {self.own_key}
-            remaining = deadline - time.monotonic()
-            if not wait or expected <= have or remaining <= 0:
-                break
-            try:
-                self._file(self.transport.inbox.get(timeout=min(remaining, 0.01)), receiver_pose)
-            except queue.Empty:
-                pass
-        self.done.add(frame)
-        return self.pending.pop(frame, [])
-
-    def senders(self) -> set[str]:
-        """Every sender key this receiver knows: from the dataset, ever alive, or ever heard.
-
-        Not only the live ones: a sender that died (its liveliness token went away) is still
-        expected, so it shows as missing on every later frame.
-        """
-        with self.transport.alive_changed:
-            seen = set(self.transport.seen) | set(self.transport.alive)
-        return (self.known | seen | self.heard) - {self.own_key}
-
-    def missing(self, frame_items: list[Received]) -> list[str]:
-        """Known senders (:meth:`senders`) with no message among ``frame_items``, in sender-id order."""
-        return sorted(self.senders() - {m.key for m in frame_items}, key=_sender_order)
-
-
-def _sender_id(key: str) -> str:
-    return key.rsplit("/", 1)[-1]
-
-
-def _sender_order(key: str) -> tuple:
-    sid = _sender_id(key)
-    return (0, int(sid), key) if sid.isdigit() else (1, 0, key)
 
 
 def run_receiver(cfg: ReceiverConfig) -> int:
@@ -342,17 +271,21 @@ def run_receiver(cfg: ReceiverConfig) -> int:
     own_key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
     all_keys = data_key(cfg.scenario, "*", cfg.key_template)
     known = [data_key(cfg.scenario, c, cfg.key_template) for c in dataset.cav_ids(cfg.scenario)]
-    with Transport(cfg.listen, cfg.connect, cfg.allow_remote) as transport, \
+    with Transport(cfg.listen, cfg.connect, cfg.allow_remote, link=cfg.link) as transport, \
             open(out / "stats.jsonl", "w") as stats_file:
         transport.subscribe(all_keys)  # first, so senders start while this node calibrates (messages queue)
         transport.watch_liveliness(all_keys)
         own_maps, checker = _make_checker(cfg, detector, dataset, stamps, trust)
         _wait_for_senders(transport, own_key, cfg.wait_senders, cfg.wait_senders_s)
         inbox = FrameInbox(transport, checker, own_key, known)
-        for index, stamp in enumerate(tqdm(stamps, desc=f"receiver {cfg.cav}", unit="frame")):
-            stats = _receive_frame(cfg, detector, dataset, clock, checker, inbox, index, stamp, own_maps.pop(stamp, None))
-            stats_file.write(json.dumps(stats) + "\n")
-            stats_file.flush()
+        try:
+            for index, stamp in enumerate(tqdm(stamps, desc=f"receiver {cfg.cav}", unit="frame")):
+                stats = _receive_frame(cfg, detector, dataset, clock, checker, inbox, index, stamp,
+                                       own_maps.pop(stamp, None))
+                stats_file.write(json.dumps(stats) + "\n")
+                stats_file.flush()
+        finally:
+            inbox.close()
     log.info("rejections over the run: %s", dict(checker.rejections))
     return len(stamps)
 
@@ -382,87 +315,131 @@ def _wait_for_senders(transport: Transport, own_key: str, count: int, timeout_s:
             log.warning("only %d of %d senders seen after %.0f s", len(transport.seen - {own_key}), count, timeout_s)
 
 
-def _plausible_maps(cfg: ReceiverConfig, detector, accepted: list, maps: list, transforms: list,
-                    implausible: Counter) -> tuple[list, list, list]:
-    """Drop the senders whose map, in the receiver grid, is too dense to be a LiDAR scan (counted)."""
-    warped, masks = receiver_grid_views(torch.stack(maps), transforms, detector.cfg.grid, cfg.fusion_cfg)
-    keep = [k for k in range(len(maps)) if dense_share(warped[k], masks[k]) <= MAX_DENSE_SHARE]
-    implausible["implausible_dense"] += len(maps) - len(keep)
-    return [accepted[k] for k in keep], [maps[k] for k in keep], [transforms[k] for k in keep]
+@dataclass
+class FusedFrame:
+    """The receiver's work after the messages are in: boxes, the senders kept, stage times (s)."""
+
+    detections: Detections
+    method: str
+    accepted: list[Accepted]
+    coverage: list[np.ndarray]  # (H, W) bool per kept sender: its overlap with the receiver grid
+    T_s2r: list[np.ndarray]
+    seconds: dict[str, float]  # warp, fuse, rpn_head, nms
+    implausible: Counter
+
+
+def _fuse_detect(cfg: ReceiverConfig, detector, own_map: torch.Tensor, accepted: list,
+                 receiver_pose: np.ndarray) -> FusedFrame:
+    """Warp every sender at once, drop maps too dense to be a LiDAR scan (counted), fuse, RPN + head, NMS."""
+    grid, implausible, seconds = detector.cfg.grid, Counter(), {}
+    T_s2r = [sender_to_receiver(pose_to_matrix(a.header.pose), receiver_pose) for a in accepted]
+    t0 = time.perf_counter()
+    warped, masks = own_map.new_zeros((0, *own_map.shape)), torch.zeros((0, *grid.map_shape), dtype=torch.bool)
+    if cfg.fusion != "ego" and accepted:
+        maps = torch.from_numpy(np.stack([a.features for a in accepted])).to(own_map.device)  # (K, C, H, W)
+        warped, masks = receiver_grid_views(maps, T_s2r, grid, cfg.fusion_cfg)  # one warp call for all senders
+        if cfg.defence.enabled:
+            keep = [k for k in range(len(accepted)) if dense_share(warped[k], masks[k]) <= MAX_DENSE_SHARE]
+            implausible["implausible_dense"] += len(accepted) - len(keep)
+            accepted, T_s2r = [accepted[k] for k in keep], [T_s2r[k] for k in keep]
+            index = torch.tensor(keep, dtype=torch.long)
+            warped, masks = warped[index], masks[index]
+    else:
+        accepted, T_s2r = [], []  # ego: nothing of theirs is used
+    seconds["warp"] = time.perf_counter() - t0
+    method = cfg.fusion if accepted else "ego"
+    t0 = time.perf_counter()
+    fused, _ = build_fusion(method, cfg.fusion_cfg).fuse_with_info(own_map, list(warped), list(masks))  # (C, H, W)
+    seconds["fuse"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = detector.head(fused[None])  # the RPN runs here with split "extractor"
+    seconds["rpn_head"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    detections = detector.decode(out, score_threshold=cfg.score_threshold, nms_iou=cfg.fusion_cfg.nms_iou,
+                                 max_boxes=cfg.fusion_cfg.max_boxes)[0]
+    seconds["nms"] = time.perf_counter() - t0
+    return FusedFrame(detections, method, accepted, list(masks.cpu().numpy()), T_s2r, seconds, implausible)
+
+
+def _idle_s(spans: list[tuple[float, float]], start: float, end: float) -> float:
+    """Seconds of ``spans`` inside [start, end]: the worker's waits while the receiver had nothing else to do."""
+    return sum(max(0.0, min(b, end) - max(a, start)) for a, b in spans)
 
 
 def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker: MessageChecker,
                    inbox: FrameInbox, index: int, stamp: str, own_map) -> dict:
-    """One frame: own map, collect + check sender maps, fuse, detect; returns its stats line."""
+    """One frame: own map while the messages are collected and checked, fuse, detect; its stats line."""
     receiver = dataset.agent(cfg.scenario, cfg.cav, stamp)
-    t0 = time.perf_counter()
-    if own_map is None:
-        own_map = _encode(detector, receiver.points)  # (C, H, W)
-        encode_s = time.perf_counter() - t0
-    else:
-        own_map, encode_s = own_map  # computed during calibration
     rejected_before = Counter(checker.rejections)
-    t_wait = time.perf_counter()
-    wait = cfg.fusion != "ego"
-    items = inbox.collect(stamp, time.monotonic() + cfg.budget_ms / 1e3, wait, receiver.pose)
-    wait_s = time.perf_counter() - t_wait
-    accepted, bytes_rx, verify_ms, transport_ms, sender_encode_ms = [], {}, {}, {}, {}
-    for item in items:
-        sid = _sender_id(item.key)
-        bytes_rx[sid] = bytes_rx.get(sid, 0) + len(item.data)
-        t1 = time.perf_counter()
-        ok = checker.accept(item.data, clock.now(index), receiver.pose)
-        verify_ms[sid] = _ms(time.perf_counter() - t1)
-        if ok is not None:
-            accepted.append(ok)
-            sender_encode_ms[sid] = round(ok.header.encode_us / 1e3, 3)
-            transport_ms[sid] = round((item.recv_ns - ok.header.sent_ns) / 1e6, 3)
-    missing = inbox.missing(items)
-    accepted = _nearest(sorted(accepted, key=lambda a: a.header.sender), receiver, cfg.fusion_cfg.max_senders)
-    if cfg.fusion != "ego" and not accepted:
+    t_capture = time.perf_counter()
+    deadline_ns = time.time_ns() + int(cfg.budget_ms * 1e6)  # the late rule's deadline: capture + budget
+    args = (stamp, deadline_ns, cfg.fusion != "ego", receiver.pose, lambda: clock.now(index))
+    pending = inbox.start(*args) if cfg.parallel_verify else None  # decode + verify beside the own encode
+    with torch.inference_mode():
+        if own_map is None:
+            own_map = _encode(detector, receiver.points)  # (C, H, W)
+            encode_s, earlier_s = time.perf_counter() - t_capture, 0.0
+        else:
+            own_map, encode_s = own_map  # computed during calibration, before this frame's capture
+            earlier_s = encode_s
+        t_wait = time.perf_counter()
+        got = pending.result() if pending is not None else inbox.collect(*args)
+        t_got = time.perf_counter()
+        missing = inbox.missing(got.on_time)
+        accepted = _nearest(sorted(got.accepted, key=lambda a: a.header.sender), receiver, cfg.fusion_cfg.max_senders)
+        result = _fuse_detect(cfg, detector, own_map, accepted, receiver.pose)
+    t_boxes = time.perf_counter()
+    if cfg.fusion != "ego" and not result.accepted:
         log.warning("frame %s: no sender map usable (missing %s), ego-only", stamp, missing or "none")
     elif missing:
-        log.warning("frame %s: no map from %s within %.0f ms", stamp, missing, cfg.budget_ms)
-    t2 = time.perf_counter()
-    sender_maps = [torch.from_numpy(a.features).to(own_map.device) for a in accepted]
-    T_s2r = [sender_to_receiver(pose_to_matrix(a.header.pose), receiver.pose) for a in accepted]
-    implausible = Counter()
-    if cfg.defence.enabled and accepted and cfg.fusion != "ego":
-        accepted, sender_maps, T_s2r = _plausible_maps(cfg, detector, accepted, sender_maps, T_s2r, implausible)
-    method = cfg.fusion if accepted else "ego"
-    with torch.no_grad():
-        fused, _ = fuse_maps(own_map, sender_maps, T_s2r, detector.cfg.grid, method, cfg.fusion_cfg)  # (C, H, W)
-        fuse_s = time.perf_counter() - t2
-        t3 = time.perf_counter()
-        detections = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
-                                     nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes)[0]
-        head_s = time.perf_counter() - t3
-    defence = {}
-    if cfg.defence.enabled and method != "ego":
+        log.warning("frame %s: no map from %s by the %.0f ms deadline", stamp, missing, cfg.budget_ms)
+    detections, defence = result.detections, {}
+    if cfg.defence.enabled and result.method != "ego":
         t4 = time.perf_counter()
-        raw = detections
-        detections, removed = filter_detections(raw, receiver.points, cfg.defence)
-        flagged = flag_refuted(raw, removed, list(coverage_masks(T_s2r, detector.cfg.grid)), detector.cfg.grid,
-                               cfg.defence)
-        implausible["implausible_boxes"] += sum(flagged)
+        detections, removed = filter_detections(result.detections, receiver.points, cfg.defence)
+        flagged = flag_refuted(result.detections, removed, result.coverage, detector.cfg.grid, cfg.defence)
+        result.implausible["implausible_boxes"] += sum(flagged)
         defence = {"removed_boxes": int(removed.sum()), "ms": _ms(time.perf_counter() - t4)}
-    prediction = {"scenario": cfg.scenario, "timestamp": stamp, "receiver": cfg.cav, "fusion": method,
-                  "senders": [a.header.sender for a in accepted], **detections.to_json()}
+    prediction = {"scenario": cfg.scenario, "timestamp": stamp, "receiver": cfg.cav, "fusion": result.method,
+                  "senders": [a.header.sender for a in result.accepted], **detections.to_json()}
     (Path(cfg.out) / "predictions" / f"{stamp}.json").write_text(json.dumps(prediction))
-    used = [str(a.header.sender) for a in accepted]
-    arrival = max([sender_encode_ms[s] + transport_ms[s] for s in used], default=0.0)
-    receive_ms = sum(verify_ms[s] for s in used)
+    idle_s = _idle_s(got.idle, t_wait, t_got)
     return {
-        "frame": stamp, "index": index, "fusion": method, "senders_used": [int(s) for s in used],
-        "bytes": bytes_rx, "missing": [_sender_id(k) for k in missing], "late_total": inbox.late,
-        "rejections": dict(Counter(checker.rejections) - rejected_before + implausible), "boxes": len(detections),
-        "defence": defence,
-        "latency_ms": {"encode": _ms(encode_s), "sender_encode": sender_encode_ms, "transport": transport_ms,
-                       "decode_verify": verify_ms, "warp_fuse": _ms(fuse_s), "head": _ms(head_s),
-                       "wait": _ms(wait_s),
-                       # capture -> boxes without waiting: own encode runs beside the senders'
-                       "end_to_end": round(max(_ms(encode_s), arrival) + receive_ms + _ms(fuse_s) + _ms(head_s), 3)},
+        "frame": stamp, "index": index, "fusion": result.method, "senders_used": [a.header.sender for a in result.accepted],
+        "bytes": _bytes_by_sender(got.on_time), "missing": [_sender_id(k) for k in missing],
+        "late": got.late, "lost": got.lost, "link_bytes": got.link_bytes, "late_total": inbox.late,
+        "rejections": dict(Counter(checker.rejections) - rejected_before + result.implausible),
+        "boxes": len(detections), "defence": defence,
+        "latency_ms": _latency_ms(got, result, encode_s, t_got - t_wait - idle_s, idle_s,
+                                  t_boxes - t_capture - idle_s + earlier_s),
     }
+
+
+def _bytes_by_sender(items: list[Received]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for item in items:
+        out[_sender_id(item.key)] = out.get(_sender_id(item.key), 0) + len(item.data)
+    return out
+
+
+def _latency_ms(got: FrameMessages, result: FusedFrame, encode_s: float, verify_after_s: float, wait_s: float,
+                own_work_s: float) -> dict:
+    """The frame's latency breakdown (ms); ``own_work`` is what bench/receiver.py measures."""
+    used = {a.header.sender for a in result.accepted}
+    verify_ms = {_sender_id(item.key): _ms(seconds) for item, _, seconds in got.checked}
+    sender_encode = {str(ok.header.sender): round(ok.header.encode_us / 1e3, 3) for _, ok, _ in got.checked if ok}
+    transport = {str(ok.header.sender): round((item.recv_ns - ok.header.sent_ns) / 1e6, 3)
+                 for item, ok, _ in got.checked if ok}
+    s = result.seconds
+    arrival = max([sender_encode[str(u)] + transport[str(u)] for u in used], default=0.0)
+    receive_ms = sum(verify_ms[str(u)] for u in used)
+    return {"encode": _ms(encode_s), "sender_encode": sender_encode, "transport": transport, "decode_verify": verify_ms,
+            "verify_after_encode": _ms(max(verify_after_s, 0.0)), "warp": _ms(s["warp"]), "fuse": _ms(s["fuse"]),
+            "warp_fuse": _ms(s["warp"] + s["fuse"]), "rpn_head": _ms(s["rpn_head"]), "nms": _ms(s["nms"]),
+            "head": _ms(s["rpn_head"] + s["nms"]), "wait": _ms(wait_s), "own_work": _ms(own_work_s),
+            # capture -> boxes without waiting: own encode runs beside the senders', verification after it
+            "end_to_end": round(max(_ms(encode_s), arrival) + receive_ms + _ms(s["warp"] + s["fuse"])
+                                + _ms(s["rpn_head"] + s["nms"]), 3)}
 
 
 def _nearest(accepted: list, receiver: AgentObservation, max_senders: int) -> list:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from coff.v2v.link import LinkModel, ShapedInbox
+
 log = logging.getLogger("coff.v2v.transport")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -86,13 +88,18 @@ class Liveliness:
 
 
 class Transport(Liveliness):
-    """A Zenoh session: publishers, a subscriber feeding a queue, liveliness of peers."""
+    """A Zenoh session: publishers, a subscriber feeding a queue, liveliness of peers.
 
-    def __init__(self, listen: list[str] = (), connect: list[str] = (), allow_remote: bool = False):
+    With ``link`` the queue is a :class:`~coff.v2v.link.ShapedInbox`: what arrives on loopback is
+    held back until the modelled channel would have delivered it, or dropped as lost.
+    """
+
+    def __init__(self, listen: list[str] = (), connect: list[str] = (), allow_remote: bool = False,
+                 link: LinkModel | None = None):
         config = zenoh_config(listen, connect, allow_remote)  # a bad endpoint fails before anything opens
         super().__init__()
         self.session = zenoh.open(config)
-        self.inbox: queue.Queue[Received] = queue.Queue()
+        self.inbox: queue.Queue[Received] | ShapedInbox = queue.Queue() if link is None else ShapedInbox(link)
         self._declared: list = []
 
     def publisher(self, key: str):
@@ -116,7 +123,7 @@ class Transport(Liveliness):
         return False
 
     def subscribe(self, key_expr: str) -> None:
-        """Queue every sample matching ``key_expr`` in :attr:`inbox` with its arrival time."""
+        """Queue every sample matching ``key_expr`` in :attr:`inbox` with its arrival (or send) time."""
         def on_sample(sample) -> None:
             self.inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))

@@ -1,13 +1,15 @@
-"""FrameInbox without a network: which senders a frame waits for and which it reports missing."""
+"""FrameInbox without a network: which senders a frame waits for, which it reports missing, the late rule."""
 import queue
 import time
+from collections import Counter
 from types import SimpleNamespace
 
 import numpy as np
 
 from coff.geometry.grid import BEVGrid
 from coff.v2v.checks import CheckConfig
-from coff.v2v.message import encode_message
+from coff.v2v.link import LinkModel, ShapedInbox
+from coff.v2v.message import encode_message, parse_envelope
 from coff.v2v.nodes import FrameInbox
 from coff.v2v.transport import Liveliness, Received, data_key
 
@@ -19,29 +21,43 @@ POSE = np.eye(4)
 class FakeTransport(Liveliness):
     """What FrameInbox reads from a Transport: the inbox queue and the liveliness sets."""
 
-    def __init__(self):
+    def __init__(self, link: LinkModel | None = None):
         super().__init__()
-        self.inbox: queue.Queue[Received] = queue.Queue()
+        self.inbox = queue.Queue() if link is None else ShapedInbox(link)
 
-    def deliver(self, cav: int, frame: str, seq: int) -> None:
-        fmap = np.zeros((2, 4, 4), np.float32)
+    def deliver(self, cav: int, frame: str, seq: int, cells: int = 4, sent_ns: int | None = None) -> int:
+        """Put a message of about ``cells`` x 16 bytes on the wire; returns its size."""
+        fmap = np.ones((4, 1, cells), np.float32)
         data = encode_message(fmap, sender=cav, seq=seq, gen_ns=seq, scenario=SCENARIO, frame=frame,
-                              pose=[0, 0, 0, 0, 0, 0], grid=BEVGrid(), model="m")
-        self.inbox.put(Received(data_key(SCENARIO, cav), data, time.time_ns()))
+                              pose=[0, 0, 0, 0, 0, 0], grid=BEVGrid(), model="m", encoding="dense32",
+                              compression="none")
+        self.inbox.put(Received(data_key(SCENARIO, cav), data, time.time_ns() if sent_ns is None else sent_ns))
+        return len(data)
+
+
+class FakeChecker:
+    """Accepts every well-formed message (the checks themselves are tested in test_v2v_checks.py)."""
+
+    def __init__(self):
+        self.cfg, self.rejections, self.checked = CheckConfig(), Counter(), []
+
+    def accept(self, data: bytes, now_ns: int, receiver_pose):
+        self.checked.append(now_ns)
+        return SimpleNamespace(header=parse_envelope(data).header, size=len(data))
 
 
 def _inbox(transport, known=()):
-    return FrameInbox(transport, SimpleNamespace(cfg=CheckConfig()), OWN, known)
+    return FrameInbox(transport, FakeChecker(), OWN, known)
 
 
 def _frame(inbox, transport, frame: str, senders: list[int], seq: int) -> list[str]:
     for cav in senders:
         transport.deliver(cav, frame, seq)
     started = time.monotonic()
-    items = inbox.collect(frame, time.monotonic() + 30.0, True, POSE)  # a long budget: must not be waited out
+    got = inbox.collect(frame, time.time_ns() + 30 * 10**9, True, POSE)  # a long budget: must not be waited out
     assert time.monotonic() - started < 5.0, "collect waited for a sender that is not alive"
-    assert sorted(int(i.key.rsplit("/", 1)[-1]) for i in items) == sorted(senders)
-    return inbox.missing(items)
+    assert sorted(int(i.key.rsplit("/", 1)[-1]) for i in got.on_time) == sorted(senders)
+    return inbox.missing(got.on_time)
 
 
 def test_dead_sender_stays_missing_on_every_later_frame():
@@ -72,3 +88,91 @@ def test_missing_is_in_sender_id_order():
     transport = FakeTransport()
     inbox = _inbox(transport, [data_key(SCENARIO, c) for c in (9, 100, 11)])
     assert inbox.missing([]) == [data_key(SCENARIO, c) for c in (9, 11, 100)]
+
+
+# ------------------------------------------------------------------------------ the late rule
+
+def _collect(inbox, frame: str, budget_s: float, now_ns=time.time_ns):
+    started = time.monotonic()
+    got = inbox.collect(frame, time.time_ns() + int(budget_s * 1e9), True, POSE, now_ns)
+    return got, time.monotonic() - started
+
+
+def _alive(transport, *cavs: int) -> None:
+    for cav in cavs:
+        transport.mark(data_key(SCENARIO, cav), alive=True)
+
+
+def test_on_time_messages_are_checked_at_the_frame_clock_and_the_wait_ends_when_all_are_in():
+    transport = FakeTransport(LinkModel(rate_mbps=27.0))
+    inbox = _inbox(transport)
+    _alive(transport, 11, 12)
+    sizes = [transport.deliver(cav, "000000", 0, cells=600) for cav in (11, 12)]  # ~10 kB: 3 ms each on the link
+    got, elapsed = _collect(inbox, "000000", 30.0, now_ns=lambda: 123)
+    assert elapsed < 5.0 and [i.key for i in got.on_time] == [data_key(SCENARIO, c) for c in (11, 12)]
+    assert got.late == [] and got.lost == [] and got.link_bytes == sum(sizes)
+    assert inbox.checker.checked == [123, 123]  # checked with the frame's clock, once each
+
+
+def test_never_waits_for_a_message_the_link_delivers_after_the_deadline():
+    transport = FakeTransport(LinkModel(rate_mbps=0.1))  # 25 kB take 2 s on the link
+    inbox = _inbox(transport)
+    _alive(transport, 11)
+    size = transport.deliver(11, "000000", 0, cells=1500)
+    got, elapsed = _collect(inbox, "000000", 1.0)
+    assert elapsed < 0.5, "collect waited for a message that arrives after the deadline"
+    assert got.on_time == [] and got.late == ["11"] and got.link_bytes == size
+    assert inbox.missing(got.on_time) == [data_key(SCENARIO, 11)]
+
+
+def test_a_busy_channel_means_a_silent_sender_cannot_make_it_an_idle_one_is_waited_for():
+    transport = FakeTransport(LinkModel(rate_mbps=0.1))
+    inbox = _inbox(transport)
+    _alive(transport, 11, 12)
+    transport.deliver(11, "000000", 0, cells=1500)  # holds the channel for 2 s
+    got, elapsed = _collect(inbox, "000000", 1.0)
+    assert elapsed < 0.5 and got.late == ["11"]  # 12 has not sent, and nothing sent now arrives in time
+    assert inbox.missing(got.on_time) == [data_key(SCENARIO, c) for c in (11, 12)]
+    idle = FakeTransport(LinkModel(rate_mbps=27.0))
+    _alive(idle, 12)
+    got, elapsed = _collect(_inbox(idle), "000001", 0.3)  # the channel is free: 12 could still make it
+    assert 0.3 <= elapsed < 3.0 and got.on_time == [] and got.late == []
+
+
+def test_lost_messages_are_recorded_and_not_waited_for():
+    transport = FakeTransport(LinkModel(loss=1.0))
+    inbox = _inbox(transport)
+    _alive(transport, 11)
+    size = transport.deliver(11, "000000", 0)
+    got, elapsed = _collect(inbox, "000000", 1.0)
+    assert elapsed < 0.5 and got.lost == ["11"] and got.late == [] and got.link_bytes == size
+    assert inbox.heard == {data_key(SCENARIO, 11)}
+
+
+def test_without_a_link_model_a_message_stamped_after_the_deadline_is_late_and_counted_once():
+    transport = FakeTransport()
+    inbox = _inbox(transport)
+    _alive(transport, 11)
+    deadline = time.time_ns() + 10**9
+    transport.deliver(11, "000000", 0, sent_ns=deadline + 1)  # arrived 1 ns after the deadline
+    got = inbox.collect("000000", deadline, True, POSE)
+    assert got.on_time == [] and got.late == ["11"] and inbox.late == 1 and inbox.checker.checked == []
+    transport.deliver(12, "000000", 0)  # for a frame already done: dropped on arrival
+    got = inbox.collect("000001", time.time_ns(), True, POSE)
+    assert got.on_time == [] and inbox.late == 2
+
+
+def test_start_collects_in_one_worker_thread():
+    import threading
+
+    transport = FakeTransport()
+    inbox = _inbox(transport)
+    threads = []
+    inbox.checker.accept = lambda data, now_ns, pose: threads.append(threading.current_thread()) or \
+        SimpleNamespace(header=parse_envelope(data).header)
+    for seq, frame in enumerate(("000000", "000001")):
+        transport.deliver(11, frame, seq)
+        got = inbox.start(frame, time.time_ns() + 10**9, False, POSE).result(timeout=10)
+        assert [i.key for i in got.on_time] == [data_key(SCENARIO, 11)]
+    inbox.close()
+    assert len(threads) == 2 and threads[0] is threads[1] is not threading.main_thread()

@@ -84,10 +84,12 @@ def _sorted(boxes, scores):
 def test_two_senders_lossless_match_offline(world):
     out, port = world["base"] / "lossless", _free_port()
     receiver_id, senders = world["cavs"][0], world["cavs"][1:3]
-    # the defence off: this compares the wire with offline fusion, box for box
+    # the defence off: this compares the wire with offline fusion, box for box; behind the link model
+    # (27 Mbit/s, 20 ms) with a long deadline, every message still arrives in time
     recv = _node(world, "receiver", receiver_id, port, "--out", str(out), "--frames", "2", "--fusion", "coff",
                  "--budget-ms", "60000", "--wait-senders", "2", "--score-threshold", str(SCORE_THRESHOLD),
-                 "--defence", "off", log=world["base"] / "recv_lossless.log")
+                 "--defence", "off", "--link-mbps", "27", "--link-delay-ms", "20",
+                 log=world["base"] / "recv_lossless.log")
     sends = [_node(world, "sender", s, port, "--frames", "2", "--encoding", "dense32", "--compression", "zstd",
                    log=world["base"] / f"send_{s}.log") for s in senders]
     _finish([recv] + sends)
@@ -95,6 +97,10 @@ def test_two_senders_lossless_match_offline(world):
     stats = [json.loads(line) for line in (out / "stats.jsonl").read_text().splitlines()]
     assert [s["senders_used"] for s in stats] == [senders, senders]
     assert all(s["rejections"] == {} and set(s["bytes"]) == {str(i) for i in senders} for s in stats)
+    assert all(s["late"] == [] and s["lost"] == [] and s["link_bytes"] == sum(s["bytes"].values()) for s in stats)
+    for s in stats:  # each message spent at least its airtime and the delay on the modelled link
+        for sid, size in s["bytes"].items():
+            assert s["latency_ms"]["transport"][sid] >= size * 8 / 27e3 + 20.0
     for s in stats:
         pred = json.loads((out / "predictions" / f"{s['frame']}.json").read_text())
         ref = _offline(world, s["frame"], senders)
