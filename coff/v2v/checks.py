@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -49,18 +49,25 @@ class CheckConfig:
 
 @dataclass(frozen=True)
 class ReceiverSpec:
-    """What the receiver's own model produces; a sender map must match it exactly."""
+    """What the receiver's own model sends and reads; a sender message must match it exactly.
+
+    ``shape`` is the payload's (c, H, W): the full map's channels, or the codec's ``wire_channels``.
+    ``restore`` turns a decoded payload back into the (C, H, W) map (None: the payload is the map).
+    """
 
     grid: BEVGrid
     model_id: str
-    shape: tuple[int, int, int]  # (C, H, W)
+    shape: tuple[int, int, int]  # (c, H, W) on the wire
+    codec: str = ""  # "" or "c<wire_channels>" (coff.v2v.share.codec_name)
+    restore: Callable[[MessageHeader, np.ndarray], np.ndarray] | None = field(default=None, compare=False)
 
     @classmethod
     def of_detector(cls, detector) -> "ReceiverSpec":
-        """Spec from a CooperativeDetector (its grid, model id and map shape)."""
-        grid = detector.cfg.grid
-        channels = int(detector.backbone.out_channels)
-        return cls(grid=grid, model_id=str(detector.model_id), shape=(channels, *grid.map_shape))
+        """Spec from a CooperativeDetector (its grid, model id, wire shape and codec)."""
+        from coff.v2v.share import codec_name, restore, wire_shape
+
+        return cls(grid=detector.cfg.grid, model_id=str(detector.model_id), shape=wire_shape(detector),
+                   codec=codec_name(detector), restore=lambda header, payload: restore(detector, header, payload))
 
 
 @dataclass
@@ -143,8 +150,13 @@ class MessageChecker:
             raise Rejected(RejectReason.SHAPE_MISMATCH, f"sender {h.sender} shape {h.shape} != {self.spec.shape}")
         if h.model != self.spec.model_id:
             raise Rejected(RejectReason.MODEL_MISMATCH, f"sender {h.sender} model {h.model!r} != {self.spec.model_id!r}")
-        features = decode_payload(envelope, cfg.limits)
-        self._check_values(h, features)
+        if h.codec != self.spec.codec:
+            raise Rejected(RejectReason.CODEC_MISMATCH, f"sender {h.sender} codec {h.codec!r} != {self.spec.codec!r}")
+        payload = decode_payload(envelope, cfg.limits)
+        if not np.isfinite(payload).all():  # before the codec: a NaN code would spread over a cell's channels
+            raise Rejected(RejectReason.NON_FINITE, f"sender {h.sender} payload has NaN/inf")
+        features = payload if self.spec.restore is None else self.spec.restore(h, payload)
+        self._check_values(h, features)  # on the map that will be fused, whatever the codec
         return Accepted(header=h, features=features, size=envelope.size)
 
     def _remember(self, h: MessageHeader, now_ns: int) -> None:

@@ -28,6 +28,9 @@ def add_commands(subparsers) -> None:
     sender.add_argument("--rate", type=float, default=10.0, help="replay rate, Hz")
     sender.add_argument("--encoding", choices=ENCODINGS, default=DEFAULT_ENCODING)
     sender.add_argument("--compression", choices=COMPRESSIONS, default=DEFAULT_COMPRESSION)
+    sender.add_argument("--select", metavar="SCORE[:MARGIN]",
+                        help="send only the occupied cells within MARGIN cells (default 2) of where this vehicle's "
+                             "own head scores a car >= SCORE (docs/wire-format.md; default: every occupied cell)")
     sender.add_argument("--wait-subscriber", type=float, default=30.0,
                         help="seconds to wait for a receiver before replaying")
     sender.set_defaults(func=_sender)
@@ -107,8 +110,8 @@ def _sender(args) -> int:
     _logging(args)
     run_sender(SenderConfig(
         data=args.data, split=args.split, scenario=args.scenario, cav=args.cav, key=args.key, rate=args.rate,
-        encoding=args.encoding, compression=args.compression, listen=args.listen, connect=args.connect,
-        frames=args.frames, clock=args.clock, weights=_weights(args), device=args.device,
+        encoding=args.encoding, compression=args.compression, select=args.select, listen=args.listen,
+        connect=args.connect, frames=args.frames, clock=args.clock, weights=_weights(args), device=args.device,
         key_template=args.key_expr, wait_subscriber_s=args.wait_subscriber, allow_remote=args.allow_remote))
     return 0
 

@@ -33,7 +33,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from coff.geometry.grid import BEVGrid
 
 MAGIC = b"COFF"
-WIRE_VERSION = 1
+WIRE_VERSION = 2  # 2 added the header's codec and cells; version 1 messages are still read
+READ_VERSIONS = (1, 2)
 _PREFIX = struct.Struct(">4sHI")  # magic, version, header length
 _SIG_LEN = struct.Struct(">H")
 MAX_HEADER_BYTES = 4096
@@ -66,6 +67,7 @@ class RejectReason(str, enum.Enum):
     GRID_MISMATCH = "grid_mismatch"
     SHAPE_MISMATCH = "shape_mismatch"
     MODEL_MISMATCH = "model_mismatch"
+    CODEC_MISMATCH = "codec_mismatch"
     NON_FINITE = "non_finite"
     OUT_OF_BOUNDS = "out_of_bounds"
 
@@ -111,6 +113,8 @@ class MessageHeader:
     scale: tuple[float, ...] = ()  # int8 step: 1 value (per tensor) or C (per channel)
     encode_us: int = 0  # sender time from capture to these bytes (feature + message encode), us
     sent_ns: int = 0  # sender wall clock when the bytes were made (transport latency, not freshness)
+    codec: str = ""  # version 2: the channel codec of the payload ("" = the full map, "c32" = 32-value code)
+    cells: str = "occupied"  # version 2: which cells the sender kept (coff.v2v.share.MessageConfig.cells)
     version: int = WIRE_VERSION
 
     def to_json_bytes(self) -> bytes:
@@ -205,8 +209,8 @@ def encode_payload(features: np.ndarray, encoding: str, per_channel: bool = True
 def encode_message(features, *, sender: int, seq: int, gen_ns: int, scenario: str, frame: str,
                    pose, grid: BEVGrid, model: str, encoding: str = DEFAULT_ENCODING,
                    compression: str = DEFAULT_COMPRESSION, private_key: ec.EllipticCurvePrivateKey | None = None,
-                   per_channel: bool = True, encode_us: int = 0) -> bytes:
-    """Encode, compress and sign one (C, H, W) feature map; returns the bytes to publish.
+                   per_channel: bool = True, encode_us: int = 0, codec: str = "", cells: str = "occupied") -> bytes:
+    """Encode, compress and sign one (C, H, W) feature map (or codec payload); returns the bytes to publish.
 
     ``encode_us`` is the sender's time from capture to the map; the time spent here is added.
     """
@@ -221,7 +225,8 @@ def encode_message(features, *, sender: int, seq: int, gen_ns: int, scenario: st
         pose=tuple(float(v) for v in np.asarray(pose, dtype=np.float64).reshape(6)),
         grid=grid.to_dict(), model=str(model), shape=tuple(int(s) for s in fmap.shape), dtype="float32",
         encoding=encoding, compression=compression, payload_len=len(payload), raw_len=len(raw),
-        encode_us=int(encode_us + (time.perf_counter() - started) * 1e6), sent_ns=time.time_ns(), **fields)
+        encode_us=int(encode_us + (time.perf_counter() - started) * 1e6), sent_ns=time.time_ns(),
+        codec=str(codec), cells=str(cells), **fields)
     header_bytes = header.to_json_bytes()
     if len(header_bytes) > MAX_HEADER_BYTES:
         raise ValueError(f"header of {len(header_bytes)} bytes exceeds {MAX_HEADER_BYTES}")
@@ -274,6 +279,8 @@ def _parse_grid(v) -> dict:
 
 
 _HEADER_KEYS = {f.name for f in MessageHeader.__dataclass_fields__.values()}
+_V2_KEYS = {"codec", "cells"}
+_KEYS_OF_VERSION = {1: _HEADER_KEYS - _V2_KEYS, 2: _HEADER_KEYS}
 
 
 def parse_header(header_bytes: bytes) -> MessageHeader:
@@ -291,10 +298,15 @@ def _parse_header(header_bytes: bytes) -> MessageHeader:
         d = json.loads(header_bytes.decode("utf-8"), parse_constant=_reject_constant)
     except (ValueError, RecursionError, UnicodeDecodeError) as err:
         raise Rejected(RejectReason.MALFORMED, f"header is not JSON: {type(err).__name__}") from None
-    if type(d) is not dict or set(d) != _HEADER_KEYS:
-        raise Rejected(RejectReason.MALFORMED, "header keys differ from the version-1 set")
-    if _as_int(d, "version", 0, 2**16) != WIRE_VERSION:
-        raise Rejected(RejectReason.MALFORMED, f"header version {d['version']} != {WIRE_VERSION}")
+    if type(d) is not dict or "version" not in d:
+        raise Rejected(RejectReason.MALFORMED, "header is not an object with a version")
+    version = _as_int(d, "version", 0, 2**16)
+    if version not in READ_VERSIONS:
+        raise Rejected(RejectReason.MALFORMED, f"header version {version}: this receiver reads {READ_VERSIONS}")
+    if set(d) != _KEYS_OF_VERSION[version]:
+        raise Rejected(RejectReason.MALFORMED, f"header keys differ from the version-{version} set")
+    if version == 1:  # a full map of every occupied cell: what version 1 could only carry
+        d = {**d, "codec": "", "cells": "occupied"}
     shape = d["shape"]
     if type(shape) is not list or len(shape) != 3 or not all(type(s) is int and 1 <= s <= 2**20 for s in shape):
         raise Rejected(RejectReason.MALFORMED, "header field 'shape' must be 3 positive ints")
@@ -313,7 +325,7 @@ def _parse_header(header_bytes: bytes) -> MessageHeader:
         encoding=encoding, compression=compression, payload_len=_as_int(d, "payload_len"),
         raw_len=_as_int(d, "raw_len"), nnz=_as_int(d, "nnz"), index_dtype=index_dtype,
         scale=_as_floats(d, "scale"), encode_us=_as_int(d, "encode_us"),
-        sent_ns=_as_int(d, "sent_ns"), version=WIRE_VERSION)
+        sent_ns=_as_int(d, "sent_ns"), codec=_as_str(d, "codec", 16), cells=_as_str(d, "cells", 64), version=version)
 
 
 def parse_envelope(data: bytes, limits: Limits = Limits()) -> Envelope:
@@ -329,12 +341,14 @@ def parse_envelope(data: bytes, limits: Limits = Limits()) -> Envelope:
     magic, version, header_len = _PREFIX.unpack_from(view, 0)
     if magic != MAGIC:
         raise Rejected(RejectReason.MALFORMED, "bad magic")
-    if version != WIRE_VERSION:
-        raise Rejected(RejectReason.MALFORMED, f"protocol version {version} != {WIRE_VERSION}")
+    if version not in READ_VERSIONS:
+        raise Rejected(RejectReason.MALFORMED, f"protocol version {version}: this receiver reads {READ_VERSIONS}")
     if header_len > MAX_HEADER_BYTES or _PREFIX.size + header_len + _SIG_LEN.size > size:
         raise Rejected(RejectReason.MALFORMED, f"header length {header_len} does not fit")
     header_end = _PREFIX.size + header_len
     header = parse_header(bytes(view[_PREFIX.size:header_end]))
+    if header.version != version:
+        raise Rejected(RejectReason.MALFORMED, f"header version {header.version} != prefix version {version}")
     payload_end = header_end + header.payload_len
     if payload_end + _SIG_LEN.size > size:
         raise Rejected(RejectReason.MALFORMED, f"payload length {header.payload_len} exceeds the message")

@@ -32,6 +32,7 @@ from coff.v2v.keys import TrustStore, load_private_key
 from coff.v2v.message import DEFAULT_COMPRESSION, DEFAULT_ENCODING, encode_message
 from coff.v2v.inbox import FrameInbox, FrameMessages, _sender_id, _sender_order  # noqa: F401 (FrameInbox: nodes API)
 from coff.v2v.link import LinkModel
+from coff.v2v.share import MessageConfig, codec_name, compose
 from coff.v2v.transport import DEFAULT_KEY_TEMPLATE, Received, Transport, check_endpoints, data_key
 
 log = logging.getLogger("coff.v2v.nodes")
@@ -153,6 +154,7 @@ class SenderConfig:
     rate: float = 10.0
     encoding: str = DEFAULT_ENCODING
     compression: str = DEFAULT_COMPRESSION
+    select: str | None = None  # "SCORE[:MARGIN]": spatial selection (coff.v2v.share); None: every occupied cell
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     frames: int | None = None
@@ -168,6 +170,15 @@ class SenderConfig:
         if not self.rate > 0:
             raise ValueError(f"--rate {self.rate}: expected a replay rate > 0 Hz")
         Clock(self.clock)
+        self.message  # a bad --select fails here, before anything loads
+
+    @property
+    def message(self) -> MessageConfig:
+        parts = [self.encoding, self.compression] + ([f"select={self.select}"] if self.select else [])
+        try:
+            return MessageConfig.parse(",".join(parts))
+        except ValueError as err:
+            raise ValueError(f"--select {self.select}: {err}") from None
 
 
 def run_sender(cfg: SenderConfig) -> int:
@@ -179,6 +190,7 @@ def run_sender(cfg: SenderConfig) -> int:
     check_endpoints(cfg.connect, cfg.allow_remote, "--connect")
     clock = Clock(cfg.clock)
     detector = load_detector(cfg.weights, cfg.device)
+    message = cfg.message
     key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
     with Transport(cfg.listen, cfg.connect, cfg.allow_remote) as transport:
         publisher = transport.publisher(key)
@@ -192,10 +204,11 @@ def run_sender(cfg: SenderConfig) -> int:
             gen_ns = clock.now(seq)  # capture: the points are available now
             t0 = time.perf_counter()
             fmap = _encode(detector, agent.points)  # (C, H, W)
-            data = encode_message(fmap, sender=cfg.cav, seq=seq, gen_ns=gen_ns, scenario=cfg.scenario,
+            payload = compose(detector, fmap, message)  # the selected cells, through the codec if any
+            data = encode_message(payload, sender=cfg.cav, seq=seq, gen_ns=gen_ns, scenario=cfg.scenario,
                                   frame=stamp, pose=matrix_to_pose(agent.pose), grid=detector.cfg.grid,
                                   model=detector.model_id, encoding=cfg.encoding, compression=cfg.compression,
-                                  private_key=private_key, encode_us=int((time.perf_counter() - t0) * 1e6))
+                                  codec=codec_name(detector), cells=message.cells, private_key=private_key, encode_us=int((time.perf_counter() - t0) * 1e6))
             publisher.put(data)
             log.info("published frame %s seq %d: %d bytes", stamp, seq, len(data))
             print(f"published {stamp} {len(data)}", flush=True)  # tests and scripts follow progress on stdout

@@ -10,7 +10,7 @@ import zstandard
 from coff.geometry.grid import BEVGrid
 from coff.v2v.keys import generate_private_key
 from coff.v2v.message import (COMPRESSIONS, ENCODINGS, LOSSLESS_ENCODINGS, MAGIC, Limits, MessageHeader,
-                              Rejected, RejectReason, decode_message, encode_message, parse_envelope)
+                              Rejected, RejectReason, WIRE_VERSION, decode_message, encode_message, parse_envelope)
 
 SHAPE = (128, 100, 88)
 POSE = [10.0, -3.5, 1.9, 0.5, 33.3, -1.0]
@@ -52,7 +52,7 @@ def test_round_trip_every_encoding(encoding, compression):
 def test_byte_layout_matches_the_documented_format():
     data = message(encoding="sparse16", compression="none")
     magic, version, header_len = struct.unpack_from(">4sHI", data, 0)
-    assert magic == MAGIC == b"COFF" and version == 1
+    assert magic == MAGIC == b"COFF" and version == 2
     header = json.loads(data[10:10 + header_len])
     assert list(header) == sorted(header)  # canonical: sorted keys
     payload_end = 10 + header_len + header["payload_len"]
@@ -86,7 +86,7 @@ def _forge(header_changes: dict, payload: bytes) -> bytes:
     base = parse_envelope(message(compression="none")).header
     fields = {**base.__dict__, **header_changes, "payload_len": len(payload)}
     header = MessageHeader(**fields).to_json_bytes()
-    return struct.pack(">4sHI", MAGIC, 1, len(header)) + header + payload + struct.pack(">H", 0)
+    return struct.pack(">4sHI", MAGIC, WIRE_VERSION, len(header)) + header + payload + struct.pack(">H", 0)
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4"])
