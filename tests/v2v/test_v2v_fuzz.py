@@ -1,12 +1,18 @@
-"""Fuzzing: random and mutated messages raise nothing but Rejected (>= 10,000 examples in all)."""
+"""Fuzzing: random and mutated messages (versions 1 and 2, full maps and codec payloads) raise nothing but
+Rejected (>= 10,000 examples in all)."""
+import json
 import struct
 
 import numpy as np
+import torch
+from cryptography.hazmat.primitives import hashes
+from cryptography.hazmat.primitives.asymmetric import ec
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import pose_to_matrix
+from coff.model.codec import ChannelCodec
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec
 from coff.v2v.keys import TrustStore, generate_private_key
 from coff.v2v.message import Limits, Rejected, decode_message, encode_message
@@ -27,7 +33,33 @@ def _valid(encoding: str, compression: str) -> bytes:
                           compression=compression, private_key=KEY)
 
 
+CODE_SHAPE = (4, *SHAPE[1:])  # a channel codec's payload: 4 values per cell, of either sign
+CODEC = ChannelCodec(SHAPE[0], CODE_SHAPE[0])
+
+
+def _valid_code(encoding: str) -> bytes:
+    rng = np.random.default_rng(2)
+    code = (rng.normal(0, 1, CODE_SHAPE) * (rng.random(SHAPE[1:]) < 0.1)).astype(np.float32)
+    return encode_message(code, sender=1, seq=4, gen_ns=10**18, scenario="s", frame="000071",
+                          pose=[1, 2, 1.9, 0, 10, 0], grid=GRID, model="m", encoding=encoding, compression="zstd",
+                          private_key=KEY, codec="c4", cells="score>=0.3+2;requested:score>=0.1")
+
+
+def _as_version_1(data: bytes) -> bytes:
+    """The same map as a version-1 sender framed it (no codec, no cells), signed again."""
+    header_len = struct.unpack_from(">I", data, 6)[0]
+    header = json.loads(data[10:10 + header_len])
+    payload = data[10 + header_len:10 + header_len + header["payload_len"]]
+    header = {k: v for k, v in header.items() if k not in ("codec", "cells")} | {"version": 1}
+    header_bytes = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    signed = struct.pack(">4sHI", b"COFF", 1, len(header_bytes)) + header_bytes + payload
+    signature = KEY.sign(signed, ec.ECDSA(hashes.SHA256()))
+    return signed + struct.pack(">H", len(signature)) + signature
+
+
 VALID = [_valid(e, c) for e in ("dense32", "int8", "sparse16", "sparse8") for c in ("none", "zstd", "lz4")]
+VALID_V1 = [_as_version_1(_valid(e, "zstd")) for e in ("sparse16", "int8")]
+VALID_CODE = [_valid_code(e) for e in ("sparse16", "sparse8", "dense16")]
 
 
 def _decode_only_rejected(data: bytes) -> None:
@@ -50,8 +82,8 @@ def test_random_bytes(data):
 
 @st.composite
 def mutated(draw):
-    data = bytearray(draw(st.sampled_from(VALID)))
-    kind = draw(st.sampled_from(["flip", "truncate", "extend", "length", "splice"]))
+    data = bytearray(draw(st.sampled_from(VALID + VALID_V1 + VALID_CODE)))
+    kind = draw(st.sampled_from(["flip", "truncate", "extend", "length", "splice", "field"]))
     if kind == "flip":
         for _ in range(draw(st.integers(1, 8))):
             pos = draw(st.integers(0, len(data) - 1))
@@ -69,6 +101,11 @@ def mutated(draw):
             struct.pack_into(">H", data, len(data) - 2 - _sig_len(data), value % 2**16)
         else:
             data = bytearray(_edit_json_int(bytes(data), target, value))
+    elif kind == "field":  # a version-2 string field, or the version, rewritten (header_len now lies)
+        key = draw(st.sampled_from([b'"codec":"', b'"cells":"', b'"version":']))
+        start = data.find(key)
+        if start >= 0:
+            data[start + len(key):start + len(key) + draw(st.integers(0, 8))] = draw(st.binary(max_size=12))
     else:  # splice a random chunk in the middle
         pos = draw(st.integers(0, len(data)))
         data[pos:pos + draw(st.integers(0, 32))] = draw(st.binary(max_size=32))
@@ -112,7 +149,25 @@ def test_mutated_messages_through_the_checker(data):
         assert sum(check.rejections.values()) == 1
 
 
+@settings(max_examples=1500, **SETTINGS)
+@given(mutated())
+def test_mutated_messages_through_a_codec_receiver(data):
+    trust = TrustStore({1: KEY.public_key()})
+    restore = lambda header, payload: CODEC.restore(torch.from_numpy(payload)[None])[0].detach().numpy()
+    check = MessageChecker(trust, ReceiverSpec(GRID, "m", CODE_SHAPE, codec="c4", restore=restore),
+                           CheckConfig(window_ms=1e12, max_message_bytes=200_000, max_decompressed_bytes=200_000))
+    try:
+        accepted = check.check(data, 10**18, pose_to_matrix([0, 0, 1.9, 0, 0, 0]))
+        assert accepted.features.shape == SHAPE and accepted.features.min() >= 0  # restored, as fused
+    except Rejected:
+        assert sum(check.rejections.values()) == 1
+
+
 def test_unmutated_messages_decode():
-    for data in VALID:
+    for data in VALID + VALID_V1:
         header, fmap = decode_message(data, KEY.public_key(), limits=LIMITS)
         assert fmap.shape == SHAPE and header.seq == 3
+    assert {decode_message(d)[0].version for d in VALID_V1} == {1}
+    for data in VALID_CODE:
+        header, code = decode_message(data, KEY.public_key(), limits=LIMITS)
+        assert code.shape == CODE_SHAPE and header.codec == "c4" and header.cells.startswith("score>=0.3")
