@@ -12,6 +12,11 @@ worker) + what verification is left after the encode + warp + fusion + RPN + hea
 columns are the node's ``latency_ms`` keys in stats.jsonl; the free-space defence runs after the
 boxes and is shown apart (``defence``).  Medians and p90 over frames x repeats, the first frame of
 each run discarded as warm-up.
+
+A second table puts the same messages on the link model (coff.v2v.link.arrival_times, 27 Mbit/s by
+default): every sender sends when its own encode is done (the receiver's median own encode: the
+same network) and the table says when the messages arrive and how many make the receiver's
+default deadline (capture + ReceiverConfig.budget_ms).
 """
 from __future__ import annotations
 
@@ -35,6 +40,7 @@ from coff.geometry.transforms import matrix_to_pose
 from coff.model.detector import load_detector
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
 from coff.v2v.keys import TrustStore, generate_private_key
+from coff.v2v.link import LinkModel, arrival_times
 from coff.v2v.message import DEFAULT_COMPRESSION, DEFAULT_ENCODING, encode_message
 from coff.v2v.nodes import FRAME_PERIOD_NS, Clock, FrameInbox, ReceiverConfig, _encode, _receive_frame
 from coff.v2v.transport import Liveliness, Received, data_key
@@ -81,7 +87,7 @@ def run(args, fusion: str, n_senders: int, detector, frames, maps, out: Path) ->
                          fusion=fusion, budget_ms=60_000.0, score_threshold=args.score_threshold,
                          defence=DefenceConfig(enabled=args.defence == "on"), parallel_verify=not args.serial)
     schedule = [(r, k) for r in range(args.repeats) for k in range(len(frames))]
-    rows: dict[str, list[float]] = {s: [] for s in STAGES}
+    rows: dict[str, list] = {s: [] for s in STAGES + ("sizes",)}
     for index, (_, k) in enumerate(tqdm([(0, 0)] + schedule, desc=f"{fusion} {n_senders} sender(s)", leave=False)):
         frame = frames[k]
         stamp = f"{index:06d}"  # one frame name per pass, as a replay's timestamps
@@ -103,8 +109,20 @@ def run(args, fusion: str, n_senders: int, detector, frames, maps, out: Path) ->
             value = lat[stage]
             rows[stage].append(sum(value.values()) if isinstance(value, dict) else value)
         rows["defence"].append(stats["defence"].get("ms", 0.0))
+        rows["sizes"].append(list(stats["bytes"].values()))
     inbox.close()
     return rows
+
+
+def link_row(rows: dict[str, list], link: LinkModel, budget_ms: float) -> str:
+    """Bytes per message, median arrival (ms after capture) of each sender's message, how many are on time."""
+    send_s = float(np.median(rows["encode"])) / 1e3
+    arrivals = [[a for a in arrival_times(sizes, [send_s] * len(sizes), link)] for sizes in rows["sizes"]]
+    arrived = [[a * 1e3 if a is not None else np.inf for a in frame] for frame in arrivals]
+    median = np.median(np.asarray(arrived), axis=0)
+    on_time = np.mean([sum(a <= budget_ms for a in frame) for frame in arrived])
+    return (f"{np.mean([b for sizes in rows['sizes'] for b in sizes]):,.0f} | "
+            + ", ".join(f"{m:.0f}" for m in median) + f" | {on_time:.1f} of {len(rows['sizes'][0])}")
 
 
 def _cell(values: list[float]) -> str:
@@ -135,6 +153,7 @@ def main() -> None:
     parser.add_argument("--encoding", default=DEFAULT_ENCODING)
     parser.add_argument("--compression", default=DEFAULT_COMPRESSION)
     parser.add_argument("--score-threshold", type=float, default=0.1)
+    parser.add_argument("--link-mbps", type=float, default=27.0, help="the link model of the second table")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     dataset = OPV2VDataset(args.data, args.split)
@@ -148,6 +167,7 @@ def main() -> None:
     print("median / p90 ms per frame\n")
     print("| fusion | senders | " + " | ".join(TITLES) + " |")
     print("|---|---|" + "---|" * len(TITLES))
+    link, budget_ms, links = LinkModel(rate_mbps=args.link_mbps), ReceiverConfig.budget_ms, []
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "predictions").mkdir()
         for fusion in args.fusions:
@@ -156,6 +176,12 @@ def main() -> None:
             for n in args.senders:
                 rows = run(args, fusion, n, detector, frames, maps, Path(tmp))
                 print(f"| {fusion} | {n} | " + " | ".join(_cell(rows[s]) for s in STAGES) + " |", flush=True)
+                links.append(f"| {fusion} | {n} | " + link_row(rows, link, budget_ms) + " |")
+    print(f"\nOn one {link.rate_mbps:g} Mbit/s channel, sent at capture + own encode; deadline capture + "
+          f"{budget_ms:g} ms\n")
+    print("| fusion | senders | bytes/message (mean) | arrival ms after capture (median, per sender) | on time |")
+    print("|---|---|---|---|---|")
+    print("\n".join(links))
     load = os.getloadavg()
     print(f"\nload average after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
 

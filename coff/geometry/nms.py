@@ -17,7 +17,7 @@ import torch
 from coff.geometry.boxes import check_boxes
 from coff.geometry.iou import bev_may_overlap, bev_may_overlap_torch, bev_iou_paired, bev_iou_paired_torch
 
-BLOCK = 64
+BLOCK = 256  # per block, one IoU call inside it and one against the rest: fewer, larger calls (bench/receiver.py)
 # (first indices, second indices) of ranked boxes -> bool "the pair overlaps above the threshold"
 OverlapFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 

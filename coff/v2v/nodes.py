@@ -353,10 +353,11 @@ def _fuse_detect(cfg: ReceiverConfig, detector, own_map: torch.Tensor, accepted:
         warped, masks = receiver_grid_views(maps, T_s2r, grid, cfg.fusion_cfg)  # one warp call for all senders
         if cfg.defence.enabled:
             keep = [k for k in range(len(accepted)) if dense_share(warped[k], masks[k]) <= MAX_DENSE_SHARE]
-            implausible["implausible_dense"] += len(accepted) - len(keep)
-            accepted, T_s2r = [accepted[k] for k in keep], [T_s2r[k] for k in keep]
-            index = torch.tensor(keep, dtype=torch.long)
-            warped, masks = warped[index], masks[index]
+            if len(keep) < len(accepted):  # indexing copies the maps: only when one is dropped
+                implausible["implausible_dense"] += len(accepted) - len(keep)
+                accepted, T_s2r = [accepted[k] for k in keep], [T_s2r[k] for k in keep]
+                index = torch.tensor(keep, dtype=torch.long)
+                warped, masks = warped[index], masks[index]
     else:
         accepted, T_s2r = [], []  # ego: nothing of theirs is used
     seconds["warp"] = time.perf_counter() - t0

@@ -148,3 +148,65 @@ def test_killed_sender_receiver_goes_on_lossy_within_tolerance(world):
         assert (dist.min(axis=1) < 0.05).all()
         nearest = np.array(pred["scores"])[dist.argmin(axis=1)]
         np.testing.assert_allclose(nearest, ref.scores[top], atol=1e-3)
+
+
+# ------------------------------------------------------------------ the receiver's work, no network
+
+def _tiny_receiver(tmp_path, defence: bool):
+    import torch
+
+    from coff.geometry.grid import BEVGrid
+    from coff.model.config import ModelConfig
+    from coff.model.detector import CooperativeDetector
+    from coff.v2v.nodes import ReceiverConfig
+
+    torch.manual_seed(0)
+    grid = BEVGrid(x_range=(0.0, 25.6), y_range=(-12.8, 12.8), z_range=(-3.0, 1.0), cell=0.8, stride=2)
+    detector = CooperativeDetector(ModelConfig(grid=grid, pfn_channels=8, block1_channels=16, block1_layers=1,
+                                               block2_channels=16, block2_layers=1, channels=32)).eval()
+    cfg = ReceiverConfig(data=str(tmp_path), split="test", scenario="s", cav=1, trust=str(tmp_path), out=str(tmp_path),
+                         fusion="coff", score_threshold=0.005, defence=DefenceConfig(enabled=defence))
+    return detector, cfg
+
+
+def _cars(seed: int, offset) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    cars = [rng.uniform(-1, 1, (80, 3)) * (2.1, 0.9, 0.7) + (x, y, -0.9) for x, y in ((8, -3), (15, 4), (20, -6))]
+    xyz = np.concatenate(cars) - np.asarray(offset)
+    return np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32)
+
+
+@pytest.mark.parametrize("defence", [True, False])
+def test_fuse_detect_warps_once_drops_a_dense_sender_and_matches_offline(tmp_path, one_thread, defence):
+    from types import SimpleNamespace
+
+    import torch
+
+    from coff.fusion.pipeline import fuse_maps
+    from coff.fusion.warp import coverage_masks
+    from coff.geometry.transforms import pose_to_matrix, sender_to_receiver
+    from coff.v2v.nodes import _fuse_detect
+
+    detector, cfg = _tiny_receiver(tmp_path, defence)
+    poses = {11: (6.0, 2.0, 0.0, 0.0, 15.0, 0.0), 12: (-4.0, -1.0, 0.0, 0.0, -20.0, 0.0)}
+    with torch.no_grad():
+        own = detector.encode(torch.from_numpy(_cars(0, (0, 0, 0))))
+        honest = detector.encode(torch.from_numpy(_cars(1, poses[11][:3]))).numpy()
+    dense = np.full_like(honest, 0.5)  # non-zero in every cell: no LiDAR scan looks like this
+    accepted = [SimpleNamespace(header=SimpleNamespace(sender=s, pose=poses[s]), features=f)
+                for s, f in ((11, honest), (12, dense))]
+    result = _fuse_detect(cfg, detector, own, accepted, np.eye(4))
+    kept = [11] if defence else [11, 12]
+    assert [a.header.sender for a in result.accepted] == kept
+    assert dict(result.implausible) == ({"implausible_dense": 1} if defence else {})
+    T = [sender_to_receiver(pose_to_matrix(list(poses[s])), np.eye(4)) for s in kept]
+    np.testing.assert_array_equal(np.stack(result.coverage), coverage_masks(T, detector.cfg.grid))
+    with torch.no_grad():
+        maps = [torch.from_numpy({11: honest, 12: dense}[s]) for s in kept]
+        fused, _ = fuse_maps(own, maps, T, detector.cfg.grid, "coff", cfg.fusion_cfg)
+        expected = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
+                                   nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes)[0]
+    assert len(expected) > 0
+    np.testing.assert_array_equal(result.detections.boxes, expected.boxes)  # the same work, bit for bit
+    np.testing.assert_array_equal(result.detections.scores, expected.scores)
+    assert set(result.seconds) == {"warp", "fuse", "rpn_head", "nms"} and result.method == "coff"
