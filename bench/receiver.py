@@ -7,8 +7,9 @@ on a fake transport whose inbox already holds every sender's real signed message
 map from the same shipped detector, ``encode_message`` with the node's default encoding), checked
 by a ``MessageChecker`` exactly as the node does (frame clock, calibrated value bound).  The
 messages are there at capture, so nothing is waited for: ``own work`` is the receiver's work
-alone, capture to boxes = own encode (decode + verify of the messages run beside it in the inbox's
-worker) + what verification is left after the encode + warp + fusion + RPN + head + NMS.  The
+alone, capture to boxes = own encode + decode/verify (after the encode; with --verify-in-worker
+beside it, in the inbox's worker, and only what is left after the encode counts) + warp + fusion +
+RPN + head + NMS.  The
 columns are the node's ``latency_ms`` keys in stats.jsonl; the free-space defence runs after the
 boxes and is shown apart (``defence``).  Medians and p90 over frames x repeats, the first frame of
 each run discarded as warm-up.
@@ -85,7 +86,7 @@ def run(args, fusion: str, n_senders: int, detector, frames, maps, out: Path) ->
     inbox = FrameInbox(transport, checker, data_key(scenario, receiver_id))
     cfg = ReceiverConfig(data=args.data, split=args.split, scenario=scenario, cav=receiver_id, trust=".", out=str(out),
                          fusion=fusion, budget_ms=60_000.0, score_threshold=args.score_threshold,
-                         defence=DefenceConfig(enabled=args.defence == "on"), parallel_verify=not args.serial)
+                         defence=DefenceConfig(enabled=args.defence == "on"), parallel_verify=args.verify_in_worker)
     schedule = [(r, k) for r in range(args.repeats) for k in range(len(frames))]
     rows: dict[str, list] = {s: [] for s in STAGES + ("sizes",)}
     for index, (_, k) in enumerate(tqdm([(0, 0)] + schedule, desc=f"{fusion} {n_senders} sender(s)", leave=False)):
@@ -148,7 +149,8 @@ def main() -> None:
     parser.add_argument("--senders", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--weights", default=None, help="default: the shipped weights of each fusion (as the node)")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--serial", action="store_true", help="verify after the own encode, not beside it")
+    parser.add_argument("--verify-in-worker", action="store_true",
+                        help="decode + verify in the inbox's worker beside the own encode (ReceiverConfig.parallel_verify)")
     parser.add_argument("--defence", choices=("on", "off"), default="on")
     parser.add_argument("--encoding", default=DEFAULT_ENCODING)
     parser.add_argument("--compression", default=DEFAULT_COMPRESSION)
@@ -161,7 +163,7 @@ def main() -> None:
     frames = [dataset.frame(scenario, t) for t in dataset.timestamps(scenario)[:args.frames]]
     load = os.getloadavg()
     print(f"{len(frames)} frames of {scenario} x {args.repeats}, {len(frames[0].senders)} senders available, "
-          f"torch {args.threads} threads, {'serial' if args.serial else 'verify beside the own encode'}, "
+          f"torch {args.threads} threads, verify {'in a worker beside' if args.verify_in_worker else 'after'} the own encode, "
           f"{args.encoding} + {args.compression}, defence {args.defence}, commit {_commit()}")
     print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs\n")
     print("median / p90 ms per frame\n")

@@ -52,8 +52,8 @@ class FrameInbox:
 
     ``transport`` is anything with ``inbox`` (a queue of :class:`Received`, or a ShapedInbox) and the
     :class:`~coff.v2v.transport.Liveliness` sets; ``known`` are the sender keys expected from the
-    start (the dataset's other cavs).  All checker calls run in one worker thread (:meth:`start`)
-    or in the caller's (:meth:`collect`), never both at once.
+    start (the dataset's other cavs).  All checker calls run in the caller's thread (:meth:`collect`)
+    or in the inbox's one worker thread (:meth:`start`), never both at once.
     """
 
     def __init__(self, transport: Transport, checker: MessageChecker, own_key: str, known=()):

@@ -254,7 +254,9 @@ class ReceiverConfig:
     overwrite: bool = False  # replace the stats and predictions of an earlier run in ``out``
     defence: DefenceConfig = field(default_factory=DefenceConfig)  # plausibility of what signed senders say
     link: LinkModel | None = None  # a modelled channel between the senders and this receiver (coff.v2v.link)
-    parallel_verify: bool = True  # decode + verify the messages in a worker while the own cloud is encoded
+    # decode + verify in the inbox's worker while the own cloud is encoded: off, because on 2 cores the
+    # worker slowed the encode more than it hid (docs/benchmarks.md); for a machine with a spare core
+    parallel_verify: bool = False
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
@@ -382,7 +384,7 @@ def _idle_s(spans: list[tuple[float, float]], start: float, end: float) -> float
 
 def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker: MessageChecker,
                    inbox: FrameInbox, index: int, stamp: str, own_map) -> dict:
-    """One frame: own map while the messages are collected and checked, fuse, detect; its stats line."""
+    """One frame: own map, the messages collected and checked (beside it with ``parallel_verify``), fuse, detect."""
     receiver = dataset.agent(cfg.scenario, cfg.cav, stamp)
     rejected_before = Counter(checker.rejections)
     t_capture = time.perf_counter()
