@@ -150,7 +150,8 @@ def main() -> None:
     parser.add_argument("--weights", default=None, help="default: the shipped weights of each fusion (as the node)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--verify-in-worker", action="store_true",
-                        help="decode + verify in the inbox's worker beside the own encode (ReceiverConfig.parallel_verify)")
+                        help="decode + verify in the inbox's worker beside the own encode "
+                             "(ReceiverConfig.parallel_verify)")
     parser.add_argument("--defence", choices=("on", "off"), default="on")
     parser.add_argument("--encoding", default=DEFAULT_ENCODING)
     parser.add_argument("--compression", default=DEFAULT_COMPRESSION)
@@ -162,8 +163,9 @@ def main() -> None:
     scenario = dataset.scenarios()[0]
     frames = [dataset.frame(scenario, t) for t in dataset.timestamps(scenario)[:args.frames]]
     load = os.getloadavg()
+    where = "in a worker beside" if args.verify_in_worker else "after"
     print(f"{len(frames)} frames of {scenario} x {args.repeats}, {len(frames[0].senders)} senders available, "
-          f"torch {args.threads} threads, verify {'in a worker beside' if args.verify_in_worker else 'after'} the own encode, "
+          f"torch {args.threads} threads, verify {where} the own encode, "
           f"{args.encoding} + {args.compression}, defence {args.defence}, commit {_commit()}")
     print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs\n")
     print("median / p90 ms per frame\n")

@@ -421,7 +421,8 @@ def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker
     (Path(cfg.out) / "predictions" / f"{stamp}.json").write_text(json.dumps(prediction))
     idle_s = _idle_s(got.idle, t_wait, t_got)
     return {
-        "frame": stamp, "index": index, "fusion": result.method, "senders_used": [a.header.sender for a in result.accepted],
+        "frame": stamp, "index": index, "fusion": result.method,
+        "senders_used": [a.header.sender for a in result.accepted],
         "bytes": _bytes_by_sender(got.on_time), "missing": [_sender_id(k) for k in missing],
         "late": got.late, "lost": got.lost, "link_bytes": got.link_bytes, "late_total": inbox.late,
         "rejections": dict(Counter(checker.rejections) - rejected_before + result.implausible),
