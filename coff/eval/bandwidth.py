@@ -140,11 +140,12 @@ def bandwidth_summary(records: Sequence, main: Sequence[str], feature_methods: S
         values = [r.payload_bytes.get(key, 0) for r in records]
         return float(np.mean(values)) if values else 0.0
 
-    feature_key = "wire" if any("wire" in r.payload_bytes for r in records) else "sparse16"
+    present = lambda key: any(key in r.payload_bytes for r in records)
+    feature_key = "message" if present("message") else "wire" if present("wire") else "sparse16"
     per_method = {"ego": 0.0, "late": mean_of("late"), "early": mean_of("early")}
     per_method.update({m: mean_of(feature_key) for m in feature_methods if m in main})
-    encodings = {k: mean_of(k) for k in ("dense32", "dense16", "sparse32", "sparse16", "wire")
-                 if any(k in r.payload_bytes for r in records)}
+    encodings = {k: mean_of(k) for k in ("dense32", "dense16", "sparse32", "sparse16", "wire", "message")
+                 if present(k)}
     senders = float(np.mean([r.payload_bytes.get("n_senders", 0) for r in records])) if records else 0.0
 
     def per_message(key: str) -> float:
@@ -155,7 +156,10 @@ def bandwidth_summary(records: Sequence, main: Sequence[str], feature_methods: S
     payload_key = {"late": "late", "early": "early", **{m: feature_key for m in per_method if m not in ("ego", "late", "early")}}
     per_sender = {m: (per_message(payload_key[m]) if m in payload_key else 0.0) for m in per_method}
     per_sender.update({f"map {k}": per_message(k) for k in encodings})
+    link = {k: int(sum(r.link.get(k, 0) for r in records)) for k in ("messages", "late", "lost")}
+    link["frames_with_late_or_lost"] = int(sum(1 for r in records if r.link.get("late") or r.link.get("lost")))
     return {
+        "link": link if any(r.link for r in records) else None,
         "per_method": per_method, "feature_encoding": feature_key, "encodings": encodings,
         "per_sender_message": per_sender,
         "mean_senders_per_frame": senders, "budget_bytes_per_frame": LINK_BUDGET_BYTES,

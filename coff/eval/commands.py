@@ -144,6 +144,15 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="which GT boxes count: coff (BEV centre in range, >= --min-points points) or opencood "
                         "(all 8 corners inside the x, y, z range, no visibility test; docs/data-format.md)")
     p.add_argument("--iou", choices=("bev", "3d"), default="bev")
+    p.add_argument("--message", default="", metavar="SPEC",
+                   help="fuse what the receiver decodes from real V2V messages of this setting, e.g. full, "
+                        "sparse8, sparse16,select=0.3:2 (docs/wire-format.md); bytes and AP in one report")
+    p.add_argument("--link-mbps", type=float, help="link model: the senders' messages share one channel of this "
+                   "rate; late (after --link-budget-ms) or lost ones are not fused (default: no link model)")
+    p.add_argument("--link-delay-ms", type=float, default=0.0, help="link model: delay after serialisation")
+    p.add_argument("--link-loss", type=float, default=0.0, help="link model: probability a message is lost")
+    p.add_argument("--link-budget-ms", type=float, default=60.0,
+                   help="link model: a message must arrive this long after capture to be fused")
     p.add_argument("--no-studies", action="store_true", help="skip the Y / X sensitivity and 1-3 sender studies")
     p.add_argument("--max-frames", type=int)
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals (0: none)")
@@ -162,10 +171,36 @@ def _configs(args):
         raise ValueError(f"--min-points must be >= 0, got {args.min_points}")
     fusion_cfg = FusionConfig.from_yaml(args.fusion_config) if getattr(args, "fusion_config", None) else FusionConfig()
     cfg = EvalConfig(min_points=args.min_points, iou=getattr(args, "iou", "bev"), gt_rule=getattr(args, "gt_rule", "coff"),
-                     bootstrap=getattr(args, "bootstrap", 1000),
+                     bootstrap=getattr(args, "bootstrap", 1000), message=_message(getattr(args, "message", "")),
+                     **_link(args),
                      sensitivity=not getattr(args, "no_studies", False),
                      senders_study=not getattr(args, "no_studies", False))
     return fusion_cfg, cfg
+
+
+def _message(spec: str) -> str:
+    """``--message``: the canonical spec ("" for none); a bad one is a ValueError naming the flag."""
+    if not spec:
+        return ""
+    from coff.v2v.share import MessageConfig
+
+    try:
+        return MessageConfig.parse(spec).name
+    except ValueError as err:
+        raise ValueError(f"--message: {err}") from None
+
+
+def _link(args) -> dict:
+    """The EvalConfig link fields of the --link-* flags ({} without --link-mbps); bad values name their flag."""
+    if getattr(args, "link_mbps", None) is None:
+        return {}
+    from coff.v2v.link import LinkModel
+
+    LinkModel(args.link_mbps, args.link_delay_ms, args.link_loss)  # ValueError naming the flag
+    if not args.link_budget_ms > 0:
+        raise ValueError(f"--link-budget-ms {args.link_budget_ms}: expected a deadline > 0 ms")
+    return {"link_mbps": args.link_mbps, "link_delay_ms": args.link_delay_ms, "link_loss": args.link_loss,
+            "link_budget_ms": args.link_budget_ms}
 
 
 def _evaluate(args, data: Path, split: str, out: Path | None = None) -> dict:

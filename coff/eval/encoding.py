@@ -49,6 +49,9 @@ class EncodedFrame:
     attack: MapAttack | None = None  # a PGD attack by one sender, applied in fused_map
     check_density: bool = False  # the defence's map check: drop a sender whose map is implausibly dense
     dense_senders: set = field(default_factory=set)  # positions (into the frame's senders) it dropped
+    received: torch.Tensor | None = None  # (K, C, H, W) sender maps as the receiver gets them back (receive())
+    message_bytes: list[int] = field(default_factory=list)  # each sender's message size (with --message)
+    delivered: list[bool] | None = None  # per sender: made the frame's deadline on the link (None: no link model)
 
     def own_maps(self) -> torch.Tensor:
         """(1 + K, C, H, W): the receiver and every sender encoded in its own frame."""
@@ -66,9 +69,44 @@ class EncodedFrame:
 
     def fusion_inputs(self) -> torch.Tensor:
         """(1 + K, C, H, W): the receiver's map and the sender maps as :func:`fuse_maps` takes them."""
+        if self.received is not None:
+            return torch.cat([self.maps[:1], self.received])
         if self.fusion.align == "points" and self.aligned is not None:
             return torch.cat([self.maps[:1], self.aligned])
         return self.own_maps()
+
+    def sent_maps(self) -> torch.Tensor:
+        """(K, C, H, W): the sender maps as computed, before the wire (aligned ones with ``align: points``)."""
+        return self.aligned if self.fusion.align == "points" and self.aligned is not None else self.own_maps()[1:]
+
+    def with_message(self, message: str) -> "EncodedFrame":
+        """A copy of this encoding whose senders reach the receiver through ``message`` (no new encode)."""
+        copy = dataclasses.replace(self, received=None, message_bytes=[], delivered=None, warped=None, masks=None,
+                                   agent_detections=None, dense_senders=set())
+        copy.receive(message)
+        return copy
+
+    def receive(self, message: str = "") -> None:
+        """What the receiver gets of each sender's map: the decode of a real message (``message``, a
+        :class:`coff.v2v.share.MessageConfig` spec; the broadcast, so ``align: features`` only), else the
+        detector's codec round trip (nothing changes without a codec)."""
+        from coff.v2v.share import MessageConfig, requested_cells, round_trip
+
+        sent = self.sent_maps()
+        if len(sent) == 0:
+            return
+        with torch.no_grad():
+            if not message or self.fusion.align == "points":
+                self.received = self.detector.over_the_wire(sent)
+                return
+            cfg = MessageConfig.parse(message)
+            grid, received = self.detector.cfg.grid, []
+            for fmap, T_s2r in zip(sent, self.transforms):
+                request = None if cfg.request is None else requested_cells(self.maps[0], np.linalg.inv(T_s2r), grid)
+                restored, size = round_trip(self.detector, fmap, cfg, request)
+                received.append(restored)
+                self.message_bytes.append(size)
+            self.received = torch.stack(received)
 
     def warp(self, grid: BEVGrid) -> tuple[torch.Tensor, torch.Tensor]:
         """Senders in the receiver grid, once per frame; every fusion variant reuses the result."""
@@ -78,8 +116,16 @@ class EncodedFrame:
         return self.warped, self.masks
 
 
-def encode_frame(detector, frame: CoopFrame, senders: Sequence[int], fusion_cfg: FusionConfig) -> EncodedFrame:
-    """Encode the receiver with the senders as fusion sees them (own frame, or aligned points) in one batch."""
+def encode_frame(detector, frame: CoopFrame, senders: Sequence[int], fusion_cfg: FusionConfig,
+                 message: str = "") -> EncodedFrame:
+    """Encode the receiver with the senders as fusion sees them (own frame, or aligned points) in one batch,
+    then what the receiver gets back of each (``message``: :meth:`EncodedFrame.receive`)."""
+    encoded = _encode_agents(detector, frame, senders, fusion_cfg)
+    encoded.receive(message)
+    return encoded
+
+
+def _encode_agents(detector, frame: CoopFrame, senders: Sequence[int], fusion_cfg: FusionConfig) -> EncodedFrame:
     device = next(detector.parameters()).device
     agents = [frame.agents[0]] + [frame.agents[i] for i in senders]
     transforms = [sender_to_receiver(a.pose, frame.receiver.pose) for a in agents[1:]]
@@ -95,12 +141,13 @@ def encode_frame(detector, frame: CoopFrame, senders: Sequence[int], fusion_cfg:
 
 
 def encode_detectors(weights, frame: CoopFrame, senders: Sequence[int], fusion_cfg: FusionConfig,
-                     variants: Sequence[Variant], done: dict[str, EncodedFrame]) -> dict[str, EncodedFrame | None]:
+                     variants: Sequence[Variant], done: dict[str, EncodedFrame],
+                     message: str = "") -> dict[str, EncodedFrame | None]:
     """Detector key -> its encoding of the frame (``done`` reused; None for a detector that runs only early fusion)."""
     needs_maps = {v.weights for v in variants if v.method != "early"}
     return {key: done[key] if key in done else
-            encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg)) if key in needs_maps else None
-            for key, det in weights.detectors.items()}
+            encode_frame(det, frame, senders, weights.fusion_for(key, fusion_cfg), message) if key in needs_maps
+            else None for key, det in weights.detectors.items()}
 
 
 def decode(detector, fused: torch.Tensor, fusion_cfg: FusionConfig, score_threshold: float) -> list[Detections]:
@@ -124,7 +171,7 @@ def fused_map(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Sequen
     """The (C, H, W) map a map-level variant (ego, fcooper, coff_noenh, coff) hands to the head."""
     if variant.method == "ego":
         return encoded.maps[0], []
-    used = used_senders(frame, senders, variant)
+    used = [k for k in used_senders(frame, senders, variant) if encoded.delivered is None or encoded.delivered[k]]
     strategy = build_fusion(variant.method, variant.fusion)
     if not used:
         return strategy.fuse_with_info(encoded.maps[0], [], [])

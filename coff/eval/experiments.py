@@ -33,7 +33,7 @@ from coff.eval.demo_data import read_lidars
 from coff.eval.encoding import EncodedFrame, encode_detectors, encode_frame, info_dict, run_variants
 from coff.eval.ground_truth import counted_gt, receiver_points
 from coff.eval.protocols import TRAINED, WeightSet, build_variants, load_weight_set, paper_weights
-from coff.eval.received import arm_attack, received_frames, selected_senders
+from coff.eval.received import arm_attack, deliver_on_link, received_frames, selected_senders
 from coff.eval.receiver_defence import FrameDefence
 from coff.eval.records import KINDS, EvalConfig, ExperimentRun, FrameRecord, Variant, scenario_kind
 from coff.eval.report import write_outputs
@@ -41,6 +41,8 @@ from coff.eval.showcase import showcase
 from coff.eval.summaries import summarize
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import DefenceConfig
+
+LINKED = ("fcooper", "coff_noenh", "coff", "attfuse")  # the methods whose sender maps cross the link model
 from coff.geometry.transforms import yaw_of
 from coff.model.device import resolve_device
 
@@ -137,16 +139,21 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
     senders = selected_senders(frame, fusion_cfg)
     # 3. the defence's agreement gate, on the boxes late fusion decodes anyway
     late_key = weights.key("late")
-    late = encode_frame(weights.detectors[late_key], frame, senders, weights.fusion_for(late_key, fusion_cfg))
+    late = encode_frame(weights.detectors[late_key], frame, senders, weights.fusion_for(late_key, fusion_cfg),
+                        cfg.message)
     guard = FrameDefence.for_frame(defence, senders)
     if guard is not None:
         kept = guard.gate(late, senders, cfg.cache_score_threshold)
         if len(kept) < len(senders):  # every method fuses only the senders that agree
             senders = kept
-            late = encode_frame(weights.detectors[late_key], frame, senders, weights.fusion_for(late_key, fusion_cfg))
+            late = encode_frame(weights.detectors[late_key], frame, senders, weights.fusion_for(late_key, fusion_cfg),
+                                cfg.message)
     record.n_senders = len(senders)
-    # 4. encode once per detector, with a sender's attack armed inside fusion
-    encoded = encode_detectors(weights, frame, senders, fusion_cfg, variants, {late_key: late})
+    # 4. encode once per detector (what the receiver gets back of each sender map), a sender's attack armed
+    encoded = encode_detectors(weights, frame, senders, fusion_cfg, variants, {late_key: late}, cfg.message)
+    if cfg.link_mbps is not None:  # only the messages that arrive in time are fused
+        record.link = deliver_on_link([encoded[k] for k in {v.weights for v in variants if v.method in LINKED}],
+                                      frame, cfg)
     arm_attack(list(encoded.values()), frame, senders, perturbation)
     if guard is not None and senders:
         guard.prepare(frame, senders, grid, list(encoded.values()))
@@ -172,8 +179,10 @@ def _record_payloads(record: FrameRecord, weights: WeightSet, frame: CoopFrame, 
                      encoded: dict[str, EncodedFrame], cfg: EvalConfig) -> None:
     """The bytes the receiver got (maps as the F-Cooper weights send them, boxes as late fusion's) and
     the senders' headings relative to the receiver."""
-    late = encoded[weights.key("late")]
+    late, maps = encoded[weights.key("late")], encoded[weights.key("fcooper")]
     record.payload_bytes = bandwidth.payload_bytes([len(frame.agents[i].points) for i in senders],
-                                                   encoded[weights.key("fcooper")].fusion_inputs()[1:],
+                                                   maps.sent_maps(),
                                                    late.agents_detected(cfg.cache_score_threshold)[1:], grid=weights.grid)
+    if cfg.message:  # the real messages' bytes, of the F-Cooper weights' maps as the other map payloads
+        record.payload_bytes["message"] = sum(maps.message_bytes)
     record.sender_yaw_deg = [float(np.degrees(yaw_of(T))) for T in late.transforms]

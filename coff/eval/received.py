@@ -3,7 +3,9 @@
 The channel's effects (pose error, delay, loss, spoofed or erased points) act on the frames
 before anything is encoded (:func:`received_frames`, :mod:`coff.channel.perturb`); a PGD attack
 acts on a sender's map inside fusion, so it is armed here (:func:`arm_attack`) and applied by the
-fusion step (:func:`attacked_maps`).  The ground truth is never perturbed.
+fusion step (:func:`attacked_maps`).  With a link model (``EvalConfig.link_mbps``), the senders'
+real messages share one channel and only those that arrive by the frame's deadline are fused
+(:func:`deliver_on_link`).  The ground truth is never perturbed.
 """
 from __future__ import annotations
 
@@ -82,3 +84,31 @@ def attacked_maps(attack: MapAttack | None, detector, strategy, receiver_map: to
         maps[at] = pgd_sender_map(detector, strategy, receiver_map, maps, cells, at, attack.gt_boxes,
                                   attack.eps, attack.steps)
     return maps
+
+
+def deliver_on_link(encodings: Sequence, frame: CoopFrame, cfg) -> dict[str, int]:
+    """Which senders' messages make the frame's deadline on the modelled link, for every map detector.
+
+    Every sender sends at capture (t = 0) on one shared channel (:func:`coff.v2v.link.arrival_times`):
+    a message arriving later than ``cfg.link_budget_ms`` is late, a lost one never arrives; the fusion
+    then leaves both out (``EncodedFrame.delivered``).  Each detector's messages get a channel of their
+    own, as if every vehicle ran that method.  Returns the frame's counts: messages, late, lost.
+    """
+    import dataclasses
+    import zlib
+
+    from coff.v2v.link import LinkModel, arrival_times
+
+    seed = zlib.crc32(f"{frame.scenario}/{frame.timestamp}".encode())  # a loss draw per frame, the same every run
+    link = LinkModel(cfg.link_mbps, cfg.link_delay_ms, cfg.link_loss, seed)
+    counts = {"messages": 0, "late": 0, "lost": 0}
+    for encoded in encodings:
+        if encoded is None or not encoded.message_bytes:
+            continue
+        arrivals = arrival_times(encoded.message_bytes, [0.0] * len(encoded.message_bytes),
+                                 dataclasses.replace(link))
+        encoded.delivered = [a is not None and a * 1e3 <= cfg.link_budget_ms for a in arrivals]
+        counts["messages"] += len(arrivals)
+        counts["lost"] += sum(a is None for a in arrivals)
+        counts["late"] += sum(a is not None and a * 1e3 > cfg.link_budget_ms for a in arrivals)
+    return counts

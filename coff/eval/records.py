@@ -45,6 +45,15 @@ class EvalConfig:
     range_bin_m: float = 5.0  # width of the by-distance bins
     bootstrap: int = 1000  # frame resamples for the 95 % intervals (coff.eval.stats); 0 = no intervals
     bootstrap_seed: int = 0
+    # what a map sender puts on the wire (coff.v2v.share.MessageConfig spec, e.g. "sparse8,select=0.3:2"):
+    # "" fuses the sender maps as computed; a spec fuses what the receiver decodes from a real message
+    message: str = ""
+    # the link model (coff.v2v.link): the senders' messages share one channel of this rate; those arriving
+    # after link_budget_ms from capture, or lost, are not fused (None: no link model; needs ``message``)
+    link_mbps: float | None = None
+    link_delay_ms: float = 0.0
+    link_loss: float = 0.0
+    link_budget_ms: float = 60.0
     bins: dict[str, tuple[float, float]] = field(init=False)  # {"near": (0, 20), "far": (20, inf)}
 
     def __post_init__(self):
@@ -57,6 +66,10 @@ class EvalConfig:
         self.y_values = tuple(float(v) for v in self.y_values)
         self.x_scales = tuple(float(v) for v in self.x_scales)
         self.bins = {"near": (0.0, float(self.near_far_m)), "far": (float(self.near_far_m), math.inf)}
+        if self.link_mbps is not None:
+            self.message = self.message or "sparse16,zstd"  # a link carries real messages: the default one
+            if not self.link_budget_ms > 0:
+                raise ValueError(f"EvalConfig.link_budget_ms must be > 0, got {self.link_budget_ms!r}")
 
     def to_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
@@ -103,6 +116,7 @@ class FrameRecord:
     detections: dict[str, Detections] = field(default_factory=dict)  # variant name -> receiver frame
     infos: dict[str, list] = field(default_factory=dict)  # variant name -> per-sender fusion infos
     payload_bytes: dict[str, int] = field(default_factory=dict)  # payload kind -> bytes this frame
+    link: dict[str, int] = field(default_factory=dict)  # with a link model: messages, late, lost this frame
     sender_yaw_deg: list[float] = field(default_factory=list)  # each used sender's heading relative to the receiver
     gt_receiver_points: np.ndarray | None = None  # (M,) receiver's own points on each counted GT box
     ignored: dict[str, np.ndarray] = field(default_factory=dict)  # variant -> (N,) in a DontCare region (KITTI)

@@ -17,6 +17,9 @@ UPWARD = {  # (module, imported) -> why it is still there
     ("fusion/commands.py", "coff.eval.predictions"): "grid_record, the prediction file's grid fields",
     ("train/loop.py", "coff.eval.metrics"): "validation scores as coff eval does",
     ("eval/bandwidth.py", "coff.v2v"): "the size of a real signed V2V message, when coff.v2v is present",
+    ("eval/encoding.py", "coff.v2v"): "coff eval --message fuses what a receiver decodes from real messages",
+    ("eval/commands.py", "coff.v2v"): "--message names a coff.v2v.share.MessageConfig spec, --link-* a LinkModel",
+    ("eval/received.py", "coff.v2v.link"): "with a link model, the real messages that make the deadline are fused",
 }
 MAX_LINES = 600
 
