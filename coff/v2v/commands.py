@@ -5,7 +5,8 @@ import argparse
 import logging
 
 from coff.fusion.defence import DefenceConfig
-from coff.v2v.message import COMPRESSIONS, DEFAULT_COMPRESSION, DEFAULT_ENCODING, ENCODINGS
+from coff.v2v.message import COMPRESSIONS, DEFAULT_COMPRESSION, ENCODINGS
+from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT
 from coff.v2v.transport import DEFAULT_ENDPOINT, DEFAULT_KEY_TEMPLATE
 
 
@@ -26,11 +27,13 @@ def add_commands(subparsers) -> None:
     _common(sender, default_listen=[], default_connect=[DEFAULT_ENDPOINT])
     sender.add_argument("--key", required=True, help="this vehicle's private key PEM (from coff keys gen)")
     sender.add_argument("--rate", type=float, default=10.0, help="replay rate, Hz")
-    sender.add_argument("--encoding", choices=ENCODINGS, default=DEFAULT_ENCODING)
+    sender.add_argument("--encoding", choices=ENCODINGS, default=BROADCAST_ENCODING,
+                        help=f"payload encoding (default {BROADCAST_ENCODING}; full maps: sparse16)")
     sender.add_argument("--compression", choices=COMPRESSIONS, default=DEFAULT_COMPRESSION)
-    sender.add_argument("--select", metavar="SCORE[:MARGIN]",
+    sender.add_argument("--select", metavar="SCORE[:MARGIN]", default=BROADCAST_SELECT,
                         help="send only the occupied cells within MARGIN cells (default 2) of where this vehicle's "
-                             "own head scores a car >= SCORE (docs/wire-format.md; default: every occupied cell)")
+                             f"own head scores a car >= SCORE (docs/wire-format.md; default {BROADCAST_SELECT}; "
+                             "all: every occupied cell)")
     sender.add_argument("--wait-subscriber", type=float, default=30.0,
                         help="seconds to wait for a receiver before replaying")
     sender.set_defaults(func=_sender)
@@ -99,9 +102,9 @@ def _logging(args) -> None:
 
 def _weights(args) -> str:
     """--weights, or the shipped weights of the fleet's --fusion method."""
-    from coff.fusion.pipeline import METHOD_WEIGHTS
+    from coff.v2v.share import BROADCAST_WEIGHTS
 
-    return args.weights or METHOD_WEIGHTS[args.fusion]
+    return args.weights or BROADCAST_WEIGHTS[args.fusion]
 
 
 def _sender(args) -> int:

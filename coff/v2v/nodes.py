@@ -29,10 +29,10 @@ from coff.geometry.transforms import matrix_to_pose, pose_to_matrix, sender_to_r
 from coff.model.detector import load_detector
 from coff.v2v.checks import Accepted, CheckConfig, MessageChecker, ReceiverSpec, feature_bound
 from coff.v2v.keys import TrustStore, load_private_key
-from coff.v2v.message import DEFAULT_COMPRESSION, DEFAULT_ENCODING, encode_message
+from coff.v2v.message import DEFAULT_COMPRESSION, encode_message
 from coff.v2v.inbox import FrameInbox, FrameMessages, _sender_id, _sender_order  # noqa: F401 (FrameInbox: nodes API)
 from coff.v2v.link import LinkModel
-from coff.v2v.share import MessageConfig, codec_name, compose
+from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS, MessageConfig, codec_name, compose
 from coff.v2v.transport import DEFAULT_KEY_TEMPLATE, Received, Transport, check_endpoints, data_key
 
 log = logging.getLogger("coff.v2v.nodes")
@@ -152,14 +152,14 @@ class SenderConfig:
     cav: int
     key: str  # private key PEM
     rate: float = 10.0
-    encoding: str = DEFAULT_ENCODING
+    encoding: str = BROADCAST_ENCODING
     compression: str = DEFAULT_COMPRESSION
-    select: str | None = None  # "SCORE[:MARGIN]": spatial selection (coff.v2v.share); None: every occupied cell
+    select: str = BROADCAST_SELECT  # "SCORE[:MARGIN]": spatial selection (coff.v2v.share); "all": none
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     frames: int | None = None
     clock: str = "wall"
-    weights: str = "coff"  # the wire carries sender-frame maps: weights trained with align "features"
+    weights: str = BROADCAST_WEIGHTS["coff"]  # sender-frame maps through the codec: align "features", codec trained
     device: str = "cpu"
     key_template: str = DEFAULT_KEY_TEMPLATE
     wait_subscriber_s: float = 30.0  # replay starts once a receiver listens (or after this)
@@ -174,7 +174,7 @@ class SenderConfig:
 
     @property
     def message(self) -> MessageConfig:
-        parts = [self.encoding, self.compression] + ([f"select={self.select}"] if self.select else [])
+        parts = [self.encoding, self.compression] + ([f"select={self.select}"] if self.select != "all" else [])
         try:
             return MessageConfig.parse(",".join(parts))
         except ValueError as err:
@@ -241,7 +241,7 @@ class ReceiverConfig:
     connect: list[str] = field(default_factory=list)
     frames: int | None = None
     clock: str = "wall"
-    weights: str = "coff"  # the wire carries sender-frame maps: weights trained with align "features"
+    weights: str = BROADCAST_WEIGHTS["coff"]  # sender-frame maps through the codec: align "features", codec trained
     device: str = "cpu"
     score_threshold: float = 0.1
     key_template: str = DEFAULT_KEY_TEMPLATE

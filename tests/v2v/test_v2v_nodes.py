@@ -16,9 +16,11 @@ from coff.fusion.defence import DefenceConfig, filter_detections
 from coff.cli import main as coff_main
 from coff.data.opv2v import OPV2VDataset
 from coff.fusion.config import FusionConfig
-from coff.fusion.pipeline import detect_frame
+from coff.eval.encoding import encode_frame
+from coff.fusion.pipeline import detect_frame, fuse_maps
 from coff.model.detector import load_detector
 from coff.v2v.keys import generate_keys
+from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS
 
 ROOT = Path(__file__).resolve().parents[2]
 SCORE_THRESHOLD = 0.01  # low enough that the (possibly untrained) detector returns boxes
@@ -65,14 +67,22 @@ def _finish(procs, timeout=240):
             pytest.fail("a node did not finish in time")
 
 
-def _offline(world, stamp: str, senders: list[int], defence: bool = False):
+def _offline(world, stamp: str, senders: list[int], defence: bool = False, message: str = ""):
+    """Offline CoFF on the same agents: the codec in memory, or what ``message`` (a spec) carries."""
     frame = world["dataset"].frame(world["scenario"], stamp)
     by_id = {a.cav_id: a for a in frame.agents}
     frame.agents = [by_id[world["cavs"][0]]] + [by_id[s] for s in senders]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        detector = load_detector("coff")  # what the nodes run by default: the shipped weights of --fusion coff
-    dets = detect_frame(detector, frame, "coff", FusionConfig(align="features"), score_threshold=SCORE_THRESHOLD)
+        detector = load_detector(BROADCAST_WEIGHTS["coff"])  # what the nodes run by default for --fusion coff
+    cfg = FusionConfig(align="features")
+    if message:
+        encoded = encode_frame(detector, frame, list(range(1, len(frame.agents))), cfg, message)
+        fused, _ = fuse_maps(encoded.maps[0], list(encoded.received), encoded.transforms, detector.cfg.grid, "coff", cfg)
+        dets = detector.decode(detector.head(fused[None]), score_threshold=SCORE_THRESHOLD, nms_iou=cfg.nms_iou,
+                               max_boxes=cfg.max_boxes)[0]
+    else:
+        dets = detect_frame(detector, frame, "coff", cfg, score_threshold=SCORE_THRESHOLD)
     return filter_detections(dets, frame.agents[0].points, DefenceConfig())[0] if defence else dets
 
 
@@ -91,7 +101,7 @@ def test_two_senders_lossless_match_offline(world):
                  "--defence", "off", "--link-mbps", "27", "--link-delay-ms", "20",
                  log=world["base"] / "recv_lossless.log")
     sends = [_node(world, "sender", s, port, "--frames", "2", "--encoding", "dense32", "--compression", "zstd",
-                   log=world["base"] / f"send_{s}.log") for s in senders]
+                   "--select", "all", log=world["base"] / f"send_{s}.log") for s in senders]
     _finish([recv] + sends)
     assert recv.returncode == 0, (world["base"] / "recv_lossless.log").read_text()[-3000:]
     stats = [json.loads(line) for line in (out / "stats.jsonl").read_text().splitlines()]
@@ -118,7 +128,7 @@ def test_killed_sender_receiver_goes_on_lossy_within_tolerance(world):
     recv = _node(world, "receiver", receiver_id, port, "--out", str(out), "--frames", "3", "--fusion", "coff",
                  "--budget-ms", "60000", "--wait-senders", "2", "--score-threshold", str(SCORE_THRESHOLD),
                  log=recv_log)
-    keep = _node(world, "sender", steady, port, "--frames", "3", log=world["base"] / "send_steady.log")  # default sparse16
+    keep = _node(world, "sender", steady, port, "--frames", "3", log=world["base"] / "send_steady.log")  # the default message
     doomed_log = world["base"] / "send_doomed.log"
     # one frame per 20 s: it is surely between frames when the receiver has finished frame 0, even on a
     # loaded machine (at 3 s a busy CI box let frame 1 slip out before the kill)
@@ -138,10 +148,13 @@ def test_killed_sender_receiver_goes_on_lossy_within_tolerance(world):
     # the defence is on: no message is rejected; boxes the receiver's rays see through may be removed
     assert all(set(s["rejections"]) <= {"implausible_boxes"} and s["defence"]["removed_boxes"] >= 0 for s in stats)
     assert "went away" in recv_log.read_text()
-    # lossy sparse16 vs offline fp32 on the frames fused with the steady sender alone
+    # the default broadcast message (selected cells, int8 code) vs the same message's round trip offline,
+    # on the frames fused with the steady sender alone; it is small
+    assert all(s["bytes"][str(steady)] < 37_500 for s in stats)
     for s in stats[1:]:
         pred = json.loads((out / "predictions" / f"{s['frame']}.json").read_text())
-        ref = _offline(world, s["frame"], [steady], defence=True)
+        ref = _offline(world, s["frame"], [steady], defence=True,
+                       message=f"{BROADCAST_ENCODING},select={BROADCAST_SELECT}")
         got = np.array(pred["boxes"]).reshape(-1, 7)
         top = np.argsort(-ref.scores)[:20]  # the strongest boxes; the weakest can swap at max_boxes
         dist = np.linalg.norm(got[None, :, :2] - ref.boxes[top, None, :2], axis=-1)
