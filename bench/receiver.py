@@ -36,13 +36,13 @@ from tqdm import tqdm
 
 from coff.data.opv2v import OPV2VDataset
 from coff.fusion.defence import DefenceConfig
-from coff.fusion.pipeline import METHOD_WEIGHTS
 from coff.geometry.transforms import matrix_to_pose
 from coff.model.detector import load_detector
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
 from coff.v2v.keys import TrustStore, generate_private_key
 from coff.v2v.link import LinkModel, arrival_times
-from coff.v2v.message import DEFAULT_COMPRESSION, DEFAULT_ENCODING, encode_message
+from coff.v2v.message import DEFAULT_COMPRESSION, encode_message
+from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS, MessageConfig, codec_name, compose
 from coff.v2v.nodes import FRAME_PERIOD_NS, Clock, FrameInbox, ReceiverConfig, _encode, _receive_frame
 from coff.v2v.transport import Liveliness, Received, data_key
 
@@ -97,7 +97,8 @@ def run(args, fusion: str, n_senders: int, detector, frames, maps, out: Path) ->
                 data = encode_message(maps[k][s.cav_id], sender=s.cav_id, seq=index, gen_ns=index * FRAME_PERIOD_NS,
                                       scenario=scenario, frame=stamp, pose=matrix_to_pose(s.pose),
                                       grid=detector.cfg.grid, model=detector.model_id, encoding=args.encoding,
-                                      compression=args.compression, private_key=keys[s.cav_id])
+                                      compression=args.compression, private_key=keys[s.cav_id],
+                                      codec=codec_name(detector), cells=args.message.cells)
                 transport.inbox.put(Received(data_key(scenario, s.cav_id), data, 0))
         dataset = SimpleNamespace(agent=lambda *_: frame.receiver)
         stats = _receive_frame(cfg, detector, dataset, Clock("frame"), checker, inbox, index, stamp, None)
@@ -153,11 +154,14 @@ def main() -> None:
                         help="decode + verify in the inbox's worker beside the own encode "
                              "(ReceiverConfig.parallel_verify)")
     parser.add_argument("--defence", choices=("on", "off"), default="on")
-    parser.add_argument("--encoding", default=DEFAULT_ENCODING)
+    parser.add_argument("--encoding", default=BROADCAST_ENCODING, help="the sender node's default")
     parser.add_argument("--compression", default=DEFAULT_COMPRESSION)
+    parser.add_argument("--select", default=BROADCAST_SELECT, help="the sender node's default; all: every cell")
     parser.add_argument("--score-threshold", type=float, default=0.1)
     parser.add_argument("--link-mbps", type=float, default=27.0, help="the link model of the second table")
     args = parser.parse_args()
+    select = [] if args.select == "all" else [f"select={args.select}"]
+    args.message = MessageConfig.parse(",".join([args.encoding, args.compression] + select))
     torch.set_num_threads(args.threads)
     dataset = OPV2VDataset(args.data, args.split)
     scenario = dataset.scenarios()[0]
@@ -166,7 +170,8 @@ def main() -> None:
     where = "in a worker beside" if args.verify_in_worker else "after"
     print(f"{len(frames)} frames of {scenario} x {args.repeats}, {len(frames[0].senders)} senders available, "
           f"torch {args.threads} threads, verify {where} the own encode, "
-          f"{args.encoding} + {args.compression}, defence {args.defence}, commit {_commit()}")
+          f"message {args.message.name}, weights {args.weights or 'the node default of each fusion'}, "
+          f"defence {args.defence}, commit {_commit()}")
     print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs\n")
     print("median / p90 ms per frame\n")
     print("| fusion | senders | " + " | ".join(TITLES) + " |")
@@ -175,8 +180,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "predictions").mkdir()
         for fusion in args.fusions:
-            detector = _load(args.weights or METHOD_WEIGHTS[fusion])
-            maps = _sender_maps(detector, frames)
+            detector = _load(args.weights or BROADCAST_WEIGHTS[fusion])
+            maps = [{cav: compose(detector, fmap, args.message) for cav, fmap in agents.items()}  # what is sent
+                    for agents in _sender_maps(detector, frames)]
             for n in args.senders:
                 rows = run(args, fusion, n, detector, frames, maps, Path(tmp))
                 print(f"| {fusion} | {n} | " + " | ".join(_cell(rows[s]) for s in STAGES) + " |", flush=True)

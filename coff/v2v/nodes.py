@@ -9,6 +9,7 @@ check is deterministic however slow the CPU is (lock-step runs and tests).
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 import logging
 import time
 from collections import Counter
@@ -181,6 +182,28 @@ class SenderConfig:
             raise ValueError(f"--select {self.select}: {err}") from None
 
 
+class Prefetched:
+    """A replay's frames read one ahead in a thread: reading a PCD and its YAML (~30 ms) is the replay's
+    cost, not a vehicle's, and must not make the vehicle fall behind its 10 Hz schedule."""
+
+    def __init__(self, dataset: OPV2VDataset, scenario: str, cav: int, stamps: list[str]):
+        self.dataset, self.scenario, self.cav = dataset, scenario, cav
+        self._next = dict(zip(stamps, stamps[1:]))
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="replay")
+        self._ahead = {stamps[0]: self._pool.submit(dataset.agent, scenario, cav, stamps[0])} if stamps else {}
+
+    def agent(self, scenario: str, cav: int, stamp: str) -> AgentObservation:
+        if (scenario, cav) != (self.scenario, self.cav) or stamp not in self._ahead:
+            return self.dataset.agent(scenario, cav, stamp)
+        nxt = self._next.get(stamp)
+        if nxt is not None:
+            self._ahead[nxt] = self._pool.submit(self.dataset.agent, scenario, cav, nxt)
+        return self._ahead.pop(stamp).result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
 def run_sender(cfg: SenderConfig) -> int:
     """Replay, encode, sign and publish one agent's frames at ``cfg.rate``; returns frames sent."""
     # every input is checked before the (slow) detector load and before any Zenoh session opens
@@ -199,8 +222,9 @@ def run_sender(cfg: SenderConfig) -> int:
             log.warning("no subscriber on %s after %.0f s; publishing anyway", key, cfg.wait_subscriber_s)
         period = 1.0 / cfg.rate
         start = time.monotonic()
+        replay = Prefetched(dataset, cfg.scenario, cfg.cav, stamps)
         for seq, stamp in enumerate(tqdm(stamps, desc=f"sender {cfg.cav}", unit="frame")):
-            agent = dataset.agent(cfg.scenario, cfg.cav, stamp)
+            agent = replay.agent(cfg.scenario, cfg.cav, stamp)
             gen_ns = clock.now(seq)  # capture: the points are available now
             t0 = time.perf_counter()
             fmap = _encode(detector, agent.points)  # (C, H, W)
@@ -217,6 +241,7 @@ def run_sender(cfg: SenderConfig) -> int:
                 time.sleep(-behind)
             elif behind > period:
                 log.warning("sender %d is %.0f ms behind its %g Hz schedule", cfg.cav, behind * 1e3, cfg.rate)
+        replay.close()
         time.sleep(cfg.linger_s)
     return len(stamps)
 
@@ -293,14 +318,16 @@ def run_receiver(cfg: ReceiverConfig) -> int:
         own_maps, checker = _make_checker(cfg, detector, dataset, stamps, trust)
         _wait_for_senders(transport, own_key, cfg.wait_senders, cfg.wait_senders_s)
         inbox = FrameInbox(transport, checker, own_key, known)
+        replay = Prefetched(dataset, cfg.scenario, cfg.cav, stamps)
         try:
             for index, stamp in enumerate(tqdm(stamps, desc=f"receiver {cfg.cav}", unit="frame")):
-                stats = _receive_frame(cfg, detector, dataset, clock, checker, inbox, index, stamp,
+                stats = _receive_frame(cfg, detector, replay, clock, checker, inbox, index, stamp,
                                        own_maps.pop(stamp, None))
                 stats_file.write(json.dumps(stats) + "\n")
                 stats_file.flush()
         finally:
             inbox.close()
+            replay.close()
     log.info("rejections over the run: %s", dict(checker.rejections))
     return len(stamps)
 
