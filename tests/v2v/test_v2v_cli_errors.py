@@ -200,3 +200,11 @@ def test_sender_bad_key(world, capsys, case, needle):
 def test_sender_bad_rate(world, capsys):
     assert main(_sender(world, **{"--rate": "0"})) == 2
     _one_error(capsys, "node", "--rate", "0")
+
+
+@pytest.mark.parametrize("value, needles", [("high", ["--select high", "select=SCORE"]),
+                                            ("1.5:2", ["--select 1.5:2", "[0, 1]"]),
+                                            ("0.2:99", ["--select 0.2:99", "0-16 cells"])])
+def test_sender_bad_select(world, capsys, value, needles):
+    assert main(_sender(world, **{"--select": value})) == 2
+    _one_error(capsys, "node", *needles)
