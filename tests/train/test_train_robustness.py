@@ -109,8 +109,20 @@ def test_interrupt_in_forward_pass_restores_batchnorm_and_resume_is_exact(tmp_pa
     _assert_same_run(straight, _train(out, resume=True), out, straight[1][:4])
 
 
+@pytest.fixture
+def signal_not_ignored(request):
+    """The signal as a terminal delivers it: a shell's background job (``cmd &``) starts with SIGINT
+    ignored, and then training rightly leaves it alone (see coff.train.loop._StopSignals)."""
+    sig = request.node.callspec.params["sig"]
+    previous = signal.getsignal(sig)
+    if previous is signal.SIG_IGN:
+        signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
+    yield
+    signal.signal(sig, previous)
+
+
 @pytest.mark.parametrize("sig, words", [(signal.SIGINT, "interrupted"), (signal.SIGTERM, "stopped by SIGTERM")])
-def test_signal_finishes_the_step_then_saves(tmp_path, straight, sig, words):
+def test_signal_finishes_the_step_then_saves(tmp_path, straight, sig, words, signal_not_ignored):
     out = tmp_path / "run"
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     frames = Interrupting(5, lambda: signal.raise_signal(sig))  # while reading step 3's frames
