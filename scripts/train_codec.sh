@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The wire codec runs of issue #20 (docs/training.md): fcooper_c32 and coff_c32 fine-tuned side by side
-# (one torch thread each) with coff/configs/codec.yaml from the shipped fcooper and coff weights.
-# Resumable: rerun with the same arguments to continue.
-# usage: scripts/train_codec.sh DATA RUNS_DIR STEPS
+# The wire codec runs of issue #20 (docs/training.md): <method>_c32 fine-tuned side by side (one torch
+# thread each) with coff/configs/codec.yaml from the shipped <method> weights, for METHODS (default
+# "fcooper coff"; also attfuse, coff_noenh).  Resumable: rerun with the same arguments to continue.
+# usage: [METHODS="..."] scripts/train_codec.sh DATA RUNS_DIR STEPS
 set -euo pipefail
 DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}
 COFF=${COFF:-coff}
@@ -13,6 +13,7 @@ run() {  # FUSION NAME
   $COFF train --data "$DATA" --fusion "$1" --config coff/configs/codec.yaml --init "$1" --out "$RUNS/$2" \
     --steps "$STEPS" --threads 1 "${again[@]}"
 }
-run fcooper fcooper_c32 > "$RUNS/fcooper_c32.log" 2>&1 &
-run coff coff_c32 > "$RUNS/coff_c32.log" 2>&1 &
+for method in ${METHODS:-fcooper coff}; do
+  run "$method" "${method}_c32" > "$RUNS/${method}_c32.log" 2>&1 &
+done
 wait
