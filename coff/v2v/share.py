@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from coff.eval.bandwidth import SIGNATURE_BYTES
 from coff.fusion.warp import warp_batch
 from coff.geometry.grid import BEVGrid
 from coff.v2v.message import (COMPRESSIONS, DEFAULT_COMPRESSION, DEFAULT_ENCODING, ENCODINGS, MessageHeader,
@@ -118,14 +119,22 @@ def wire_shape(detector) -> tuple[int, int, int]:
 
 
 @torch.no_grad()
+def cell_scores(detector, fmap: Tensor) -> Tensor:
+    """(H, W): the sender's own head's car score of each cell (its best anchor)."""
+    return torch.sigmoid(detector.head(fmap[None]).cls[0]).amax(dim=0)
+
+
+def dilated(cells: Tensor, margin: int) -> Tensor:
+    """(H, W) bool cells grown by ``margin`` cells in every direction (a (2 margin + 1)^2 square)."""
+    if not margin:
+        return cells
+    grown = F.max_pool2d(cells.float()[None, None], kernel_size=2 * margin + 1, stride=1, padding=margin)
+    return grown[0, 0] > 0
+
+
 def confident_cells(detector, fmap: Tensor, score: float, margin: int) -> Tensor:
     """(H, W) bool: cells where the sender's own head scores a car >= ``score``, dilated by ``margin`` cells."""
-    head = detector.head(fmap[None])
-    scores = torch.sigmoid(head.cls[0]).amax(dim=0)  # (H, W): best anchor of each cell
-    keep = (scores >= score).to(fmap.dtype)[None, None]
-    if margin:
-        keep = F.max_pool2d(keep, kernel_size=2 * margin + 1, stride=1, padding=margin)
-    return keep[0, 0] > 0
+    return dilated(cell_scores(detector, fmap) >= score, margin)
 
 
 @torch.no_grad()
@@ -141,10 +150,10 @@ def compose(detector, fmap: Tensor, cfg: MessageConfig, request: Tensor | None =
     """The sender's (C, H, W) map -> the (c, H, W) payload it sends: selected cells, through its codec."""
     payload = fmap if detector.codec is None else detector.codec.compress(fmap[None])[0]
     if cfg.select_score is not None:
-        keep = confident_cells(detector, fmap, cfg.select_score, cfg.select_margin)
+        scores = cell_scores(detector, fmap)  # one head pass, whatever the rule
+        keep = dilated(scores >= cfg.select_score, cfg.select_margin)
         if cfg.request is not None and request is not None:
-            asked = confident_cells(detector, fmap, cfg.request, cfg.select_margin) & request.to(keep.device)
-            keep = keep | asked
+            keep = keep | (dilated(scores >= cfg.request, cfg.select_margin) & request.to(keep.device))
         payload = payload * keep.to(payload.dtype)
     return payload.detach().cpu().numpy()
 
@@ -168,6 +177,5 @@ def round_trip(detector, fmap: Tensor, cfg: MessageConfig, request: Tensor | Non
     return restored, len(data) + SIGNATURE_BYTES
 
 
-SIGNATURE_BYTES = 72  # upper bound of a DER ECDSA P-256 signature: what signing adds to an unsigned message
 _EVAL_HEADER = {"sender": 1, "seq": 0, "gen_ns": 0, "scenario": "eval", "frame": "000000", "pose": np.zeros(6)}
 

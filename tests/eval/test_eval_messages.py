@@ -39,7 +39,8 @@ def test_a_lossless_message_changes_nothing_and_its_bytes_are_a_real_messages(de
     expect = len(encode_message(sender_map, sender=1, seq=0, gen_ns=0, scenario="eval", frame="000000",
                                 pose=np.zeros(6), grid=detector.cfg.grid, model=detector.model_id,
                                 encoding="sparse32", compression="none")) + 72
-    assert run.records[0].payload_bytes["message"] == expect
+    # the header carries the sender's encode time in microseconds, whose number of digits varies by run
+    assert abs(run.records[0].payload_bytes["message"] - expect) <= 4
     assert summary["bandwidth"]["feature_encoding"] == "message"
     assert summary["config"]["eval"]["message"] == "sparse32,none"
 
