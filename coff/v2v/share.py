@@ -32,7 +32,7 @@ ALL_CELLS = "occupied"  # the header's ``cells`` of a message without selection
 # What the V2V nodes send by default (issue #20, docs/benchmarks.md "Message settings"): int8 values of the
 # cells near what the sender's own head scores a car >= 0.15, on the codec weights of BROADCAST_WEIGHTS
 BROADCAST_ENCODING, BROADCAST_SELECT = "sparse8", "0.15:2"
-BROADCAST_WEIGHTS = {"ego": "ego", "fcooper": "fcooper_c32", "coff": "coff_c32", "attfuse": "attfuse"}
+BROADCAST_WEIGHTS = {"ego": "ego", "fcooper": "fcooper_c32", "coff": "coff_c32", "attfuse": "attfuse_c32"}
 
 
 @dataclass(frozen=True)
