@@ -79,8 +79,8 @@ def main(argv=None) -> int:
                 encoded = encode_frame(detector, frame, senders, fusion[weights])
                 for setting in wanted:
                     got = encoded.with_message(setting)
+                    received = list(got.received_maps())
                     sizes[(weights, setting)] += got.message_bytes
-                    received = list(got.received) if got.received is not None else []
                     for method in {m for m, w in runs if w == weights}:
                         fused, _ = fuse_maps(got.maps[0], received, got.transforms, detector.cfg.grid, method,
                                              fusion[weights])

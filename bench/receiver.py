@@ -42,7 +42,8 @@ from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_b
 from coff.v2v.keys import TrustStore, generate_private_key
 from coff.v2v.link import LinkModel, arrival_times
 from coff.v2v.message import DEFAULT_COMPRESSION, encode_message
-from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS, MessageConfig, codec_name, compose
+from coff.v2v.share import (BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS, codec_name, compose,
+                            sender_message)
 from coff.v2v.nodes import FRAME_PERIOD_NS, Clock, FrameInbox, ReceiverConfig, _encode, _receive_frame
 from coff.v2v.transport import Liveliness, Received, data_key
 
@@ -160,8 +161,7 @@ def main() -> None:
     parser.add_argument("--score-threshold", type=float, default=0.1)
     parser.add_argument("--link-mbps", type=float, default=27.0, help="the link model of the second table")
     args = parser.parse_args()
-    select = [] if args.select == "all" else [f"select={args.select}"]
-    args.message = MessageConfig.parse(",".join([args.encoding, args.compression] + select))
+    args.message = sender_message(args.encoding, args.compression, args.select)
     torch.set_num_threads(args.threads)
     dataset = OPV2VDataset(args.data, args.split)
     scenario = dataset.scenarios()[0]

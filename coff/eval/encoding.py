@@ -49,8 +49,9 @@ class EncodedFrame:
     attack: MapAttack | None = None  # a PGD attack by one sender, applied in fused_map
     check_density: bool = False  # the defence's map check: drop a sender whose map is implausibly dense
     dense_senders: set = field(default_factory=set)  # positions (into the frame's senders) it dropped
-    received: torch.Tensor | None = None  # (K, C, H, W) sender maps as the receiver gets them back (receive())
-    message_bytes: list[int] = field(default_factory=list)  # each sender's message size (with --message)
+    message: str = ""  # a coff.v2v.share.MessageConfig spec the senders' maps cross the wire as ("": in memory)
+    received: torch.Tensor | None = None  # (K, C, H, W) sender maps as the receiver gets them back (received_maps())
+    message_bytes: list[int] = field(default_factory=list)  # each sender's message size (with a message)
     delivered: list[bool] | None = None  # per sender: made the frame's deadline on the link (None: no link model)
 
     def own_maps(self) -> torch.Tensor:
@@ -69,11 +70,7 @@ class EncodedFrame:
 
     def fusion_inputs(self) -> torch.Tensor:
         """(1 + K, C, H, W): the receiver's map and the sender maps as :func:`fuse_maps` takes them."""
-        if self.received is not None:
-            return torch.cat([self.maps[:1], self.received])
-        if self.fusion.align == "points" and self.aligned is not None:
-            return torch.cat([self.maps[:1], self.aligned])
-        return self.own_maps()
+        return torch.cat([self.maps[:1], self.received_maps()])
 
     def sent_maps(self) -> torch.Tensor:
         """(K, C, H, W): the sender maps as computed, before the wire (aligned ones with ``align: points``)."""
@@ -81,32 +78,31 @@ class EncodedFrame:
 
     def with_message(self, message: str) -> "EncodedFrame":
         """A copy of this encoding whose senders reach the receiver through ``message`` (no new encode)."""
-        copy = dataclasses.replace(self, received=None, message_bytes=[], delivered=None, warped=None, masks=None,
-                                   agent_detections=None, dense_senders=set())
-        copy.receive(message)
-        return copy
+        return dataclasses.replace(self, message=message, received=None, message_bytes=[], delivered=None,
+                                   warped=None, masks=None, agent_detections=None, dense_senders=set())
 
-    def receive(self, message: str = "") -> None:
-        """What the receiver gets of each sender's map: the decode of a real message (``message``, a
-        :class:`coff.v2v.share.MessageConfig` spec; the broadcast, so ``align: features`` only), else the
-        detector's codec round trip (nothing changes without a codec)."""
+    def received_maps(self) -> torch.Tensor:
+        """(K, C, H, W): what the receiver gets of each sender's map, made on first use (a detector that
+        fuses nothing never pays for it): the decode of a real message of ``message`` (the broadcast, so
+        ``align: features`` only; its sizes in ``message_bytes``), else the detector's codec round trip
+        (nothing changes without a codec)."""
+        if self.received is None:
+            with torch.no_grad():
+                self.received = self._through_the_wire(self.sent_maps())
+        return self.received
+
+    def _through_the_wire(self, sent: torch.Tensor) -> torch.Tensor:
         from coff.v2v.share import MessageConfig, requested_cells, round_trip
 
-        sent = self.sent_maps()
-        if len(sent) == 0:
-            return
-        with torch.no_grad():
-            if not message or self.fusion.align == "points":
-                self.received = self.detector.over_the_wire(sent)
-                return
-            cfg = MessageConfig.parse(message)
-            grid, received = self.detector.cfg.grid, []
-            for fmap, T_s2r in zip(sent, self.transforms):
-                request = None if cfg.request is None else requested_cells(self.maps[0], np.linalg.inv(T_s2r), grid)
-                restored, size = round_trip(self.detector, fmap, cfg, request)
-                received.append(restored)
-                self.message_bytes.append(size)
-            self.received = torch.stack(received)
+        if not self.message or self.fusion.align == "points" or len(sent) == 0:
+            return self.detector.over_the_wire(sent)
+        cfg, grid, received = MessageConfig.parse(self.message), self.detector.cfg.grid, []
+        for fmap, T_s2r in zip(sent, self.transforms):
+            request = None if cfg.request is None else requested_cells(self.maps[0], np.linalg.inv(T_s2r), grid)
+            restored, size = round_trip(self.detector, fmap, cfg, request)
+            received.append(restored)
+            self.message_bytes.append(size)
+        return torch.stack(received)
 
     def warp(self, grid: BEVGrid) -> tuple[torch.Tensor, torch.Tensor]:
         """Senders in the receiver grid, once per frame; every fusion variant reuses the result."""
@@ -118,10 +114,10 @@ class EncodedFrame:
 
 def encode_frame(detector, frame: CoopFrame, senders: Sequence[int], fusion_cfg: FusionConfig,
                  message: str = "") -> EncodedFrame:
-    """Encode the receiver with the senders as fusion sees them (own frame, or aligned points) in one batch,
-    then what the receiver gets back of each (``message``: :meth:`EncodedFrame.receive`)."""
+    """Encode the receiver with the senders as fusion sees them (own frame, or aligned points) in one batch;
+    ``message``: how the senders' maps reach the receiver (:meth:`EncodedFrame.received_maps`)."""
     encoded = _encode_agents(detector, frame, senders, fusion_cfg)
-    encoded.receive(message)
+    encoded.message = message
     return encoded
 
 

@@ -184,5 +184,6 @@ def _record_payloads(record: FrameRecord, weights: WeightSet, frame: CoopFrame, 
                                                    maps.sent_maps(),
                                                    late.agents_detected(cfg.cache_score_threshold)[1:], grid=weights.grid)
     if cfg.message:  # the real messages' bytes, of the F-Cooper weights' maps as the other map payloads
+        maps.received_maps()
         record.payload_bytes["message"] = sum(maps.message_bytes)
     record.sender_yaw_deg = [float(np.degrees(yaw_of(T))) for T in late.transforms]

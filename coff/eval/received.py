@@ -94,7 +94,6 @@ def deliver_on_link(encodings: Sequence, frame: CoopFrame, cfg) -> dict[str, int
     then leaves both out (``EncodedFrame.delivered``).  Each detector's messages get a channel of their
     own, as if every vehicle ran that method.  Returns the frame's counts: messages, late, lost.
     """
-    import dataclasses
     import zlib
 
     from coff.v2v.link import LinkModel, arrival_times
@@ -103,10 +102,9 @@ def deliver_on_link(encodings: Sequence, frame: CoopFrame, cfg) -> dict[str, int
     link = LinkModel(cfg.link_mbps, cfg.link_delay_ms, cfg.link_loss, seed)
     counts = {"messages": 0, "late": 0, "lost": 0}
     for encoded in encodings:
-        if encoded is None or not encoded.message_bytes:
+        if encoded is None or len(encoded.received_maps()) == 0:  # the messages are made here, once
             continue
-        arrivals = arrival_times(encoded.message_bytes, [0.0] * len(encoded.message_bytes),
-                                 dataclasses.replace(link))
+        arrivals = arrival_times(encoded.message_bytes, [0.0] * len(encoded.message_bytes), link)
         encoded.delivered = [a is not None and a * 1e3 <= cfg.link_budget_ms for a in arrivals]
         counts["messages"] += len(arrivals)
         counts["lost"] += sum(a is None for a in arrivals)

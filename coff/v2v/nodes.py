@@ -33,7 +33,8 @@ from coff.v2v.keys import TrustStore, load_private_key
 from coff.v2v.message import DEFAULT_COMPRESSION, encode_message
 from coff.v2v.inbox import FrameInbox, FrameMessages, _sender_id, _sender_order  # noqa: F401 (FrameInbox: nodes API)
 from coff.v2v.link import LinkModel
-from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS, MessageConfig, codec_name, compose
+from coff.v2v.share import (BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS, MessageConfig, codec_name,
+                            compose, sender_message)
 from coff.v2v.transport import DEFAULT_KEY_TEMPLATE, Received, Transport, check_endpoints, data_key
 
 log = logging.getLogger("coff.v2v.nodes")
@@ -175,9 +176,8 @@ class SenderConfig:
 
     @property
     def message(self) -> MessageConfig:
-        parts = [self.encoding, self.compression] + ([f"select={self.select}"] if self.select != "all" else [])
         try:
-            return MessageConfig.parse(",".join(parts))
+            return sender_message(self.encoding, self.compression, self.select)
         except ValueError as err:
             raise ValueError(f"--select {self.select}: {err}") from None
 

@@ -107,6 +107,12 @@ class MessageConfig:
         return kept if self.request is None else f"{kept};requested:score>={self.request:g}"
 
 
+def sender_message(encoding: str, compression: str, select: str) -> MessageConfig:
+    """The message of the sender node's flags: ``select`` is ``SCORE[:MARGIN]`` or ``all`` (every occupied cell)."""
+    parts = [encoding, compression] + ([] if select == "all" else [f"select={select}"])
+    return MessageConfig.parse(",".join(parts))
+
+
 def codec_name(detector) -> str:
     """The header's ``codec`` field for this detector: "" (full map) or ``c<wire_channels>``."""
     return "" if detector.codec is None else f"c{detector.codec.wire_channels}"

@@ -78,7 +78,7 @@ def _offline(world, stamp: str, senders: list[int], defence: bool = False, messa
     cfg = FusionConfig(align="features")
     if message:
         encoded = encode_frame(detector, frame, list(range(1, len(frame.agents))), cfg, message)
-        fused, _ = fuse_maps(encoded.maps[0], list(encoded.received), encoded.transforms, detector.cfg.grid, "coff", cfg)
+        fused, _ = fuse_maps(encoded.maps[0], list(encoded.received_maps()), encoded.transforms, detector.cfg.grid, "coff", cfg)
         dets = detector.decode(detector.head(fused[None]), score_threshold=SCORE_THRESHOLD, nms_iou=cfg.nms_iou,
                                max_boxes=cfg.max_boxes)[0]
     else:
