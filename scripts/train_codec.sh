@@ -1,19 +1,26 @@
 #!/usr/bin/env bash
-# The wire codec runs of issue #20 (docs/training.md): <method>_c32 fine-tuned side by side (one torch
-# thread each) with coff/configs/codec.yaml from the shipped <method> weights, for METHODS (default
-# "fcooper coff"; also attfuse, coff_noenh).  Resumable: rerun with the same arguments to continue.
+# The codec stage (docs/training.md), side by side (one torch thread each), from the shipped <method>
+# weights, for METHODS (default "fcooper coff"; also attfuse, coff_noenh):
+#  - a feature method becomes <method>_c32, fine-tuned with coff/configs/codec.yaml (issue #20);
+#  - ego and early send no map, so they get the same stage without the codec
+#    (coff/configs/codec_stage.yaml) and become <method>_3500: equal budgets (issue #19).
+# Resumable: rerun with the same arguments to continue.
 # usage: [METHODS="..."] scripts/train_codec.sh DATA RUNS_DIR STEPS
 set -euo pipefail
 DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}
 COFF=${COFF:-coff}
 mkdir -p "$RUNS"
-run() {  # FUSION NAME
+run() {  # FUSION NAME CONFIG
   local again=()
   [ -f "$RUNS/$2/state.pt" ] && again=(--resume)
-  $COFF train --data "$DATA" --fusion "$1" --config coff/configs/codec.yaml --init "$1" --out "$RUNS/$2" \
+  $COFF train --data "$DATA" --fusion "$1" --config "$3" --init "$1" --out "$RUNS/$2" \
     --steps "$STEPS" --threads 1 "${again[@]}"
 }
 for method in ${METHODS:-fcooper coff}; do
-  run "$method" "${method}_c32" > "$RUNS/${method}_c32.log" 2>&1 &
+  case $method in
+    ego|early) name=${method}_3500; config=coff/configs/codec_stage.yaml ;;
+    *) name=${method}_c32; config=coff/configs/codec.yaml ;;
+  esac
+  run "$method" "$name" "$config" > "$RUNS/$name.log" 2>&1 &
 done
 wait
