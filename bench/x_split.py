@@ -4,7 +4,8 @@ For each weights file (default: the shipped ``coff`` and ``fcooper``) and each f
 (``--frames N``: N frames spread evenly over it), the receiver and its senders (``select_senders``)
 are encoded with the alignment the weights were trained with (``--align`` overrides), and every
 sender with a non-empty overlap gives S and X under each ``s_mode`` (relative, mean_l2,
-per_channel) with the paper's constants (t1 = 0.15, t2 = 0.3, c1 = 1.2, c2 = 1.5, x_max = 1.8).
+per_channel) with the default constants (``FusionConfig()``: `coff calibrate`'s on the simulator) or
+those of ``--fusion-config`` (e.g. coff/configs/fusion_paper.yaml, the paper's).
 ``per_channel`` gives 128 values of S and X per sender: they are pooled, so each sender counts 128
 times (the same weight for every sender).
 
@@ -31,6 +32,7 @@ Printed (markdown):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import ctypes
 import ctypes.util
 import time
@@ -99,11 +101,11 @@ def frame_indices(count: int, wanted: int) -> list[int]:
 
 @torch.no_grad()
 def measure(weights: str, dataset: OPV2VDataset, indices: list[int], align: str | None,
-            windows: list[int]) -> tuple[list[SenderRecord], dict, str]:
+            windows: list[int], base: FusionConfig) -> tuple[list[SenderRecord], dict, str]:
     """Sender records and per-cell samples {(s_mode, window, area): CellSamples} of one weights file."""
     detector = load_detector(weights).eval()
     align = align or trained_alignment(weights)
-    cfg = FusionConfig(align=align)
+    cfg = dataclasses.replace(base, align=align)
     grid = detector.cfg.grid
     records, cells = [], {}
     for index in indices:
@@ -278,6 +280,7 @@ def main() -> None:
                         help="sender alignment (default: the one each weights file was trained with)")
     parser.add_argument("--windows", type=int, nargs="+", default=[3, 9, 25],
                         help="per-cell X windows, odd numbers of map cells")
+    parser.add_argument("--fusion-config", default=None, help="FusionConfig YAML (default: FusionConfig())")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     for window in args.windows:
@@ -286,8 +289,8 @@ def main() -> None:
     dataset = OPV2VDataset(args.data, args.split)
     indices = frame_indices(len(dataset), args.frames)
     started = time.perf_counter()
-    runs = {w: measure(w, dataset, indices, args.align, args.windows) for w in args.weights}
-    cfg = FusionConfig()
+    cfg = FusionConfig.from_yaml(args.fusion_config) if args.fusion_config else FusionConfig()
+    runs = {w: measure(w, dataset, indices, args.align, args.windows, cfg) for w in args.weights}
     print(f"{len(indices)} frames of {args.data} ({args.split}), {args.threads} torch thread(s), "
           f"{time.perf_counter() - started:.0f} s; thresholds t1 = {cfg.t1}, t2 = {cfg.t2}, "
           f"c1 = {cfg.c1}, c2 = {cfg.c2}, x_max = {cfg.x_max}\n")

@@ -26,10 +26,9 @@ from coff.eval.encoding import encode_frame
 from coff.eval.ground_truth import counted_gt
 from coff.eval.received import selected_senders
 from coff.eval.records import EvalConfig, FrameRecord, evaluate_records, scenario_kind
-from coff.fusion.config import FusionConfig
+from coff.fusion.config import PAPER_CONSTANTS, FusionConfig
 from coff.fusion.pipeline import fuse_maps
 
-PAPER_CONSTANTS = {"t1": 0.15, "t2": 0.30, "c1": 1.2, "c2": 1.5, "x_max": 1.8, "y": 2.0}
 CALIBRATED_KEYS = tuple(PAPER_CONSTANTS)
 FIXED_CANDIDATES = {
     "c1": (0.8, 1.0, 1.2, 1.5, 2.0),

@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from coff.data.datasets import add_dataset_arguments, resolve_split
-from coff.eval.records import GT_RULES
+from coff.eval.records import GT_RULES, PROTOCOLS
 
 
 def add_commands(subparsers) -> None:
@@ -50,14 +50,14 @@ def _add_calibrate(subparsers) -> None:
 
 
 def _add_reproduce(subparsers) -> None:
-    p = subparsers.add_parser("reproduce", help="simulate the >= 300-frame test set, evaluate both protocols, "
+    p = subparsers.add_parser("reproduce", help="simulate the >= 300-frame test set, evaluate every protocol, "
                                                  "write the report with 95%% intervals")
     p.add_argument("--out", default=Path("report/reproduce"), type=Path)
     p.add_argument("--data", type=Path, help="where the test set is simulated (default OUT/data)")
     p.add_argument("--seed", type=int, default=7000, help="test-set seed (never used in training)")
     p.add_argument("--scenarios-per-row", type=int, default=36, help="scenes per scenario kind (1-3 senders in turn)")
     p.add_argument("--frames", type=int, default=3, help="frames per scene")
-    p.add_argument("--protocols", nargs="+", default=["per-method", "paper"], choices=("per-method", "paper"))
+    p.add_argument("--protocols", nargs="+", default=["broadcast", "per-method", "paper"], choices=PROTOCOLS)
     p.add_argument("--studies", action="store_true",
                    help="also run the Y / X sensitivity and 1-3 sender studies (3x slower; the demo has them)")
     _common(p)
@@ -128,9 +128,11 @@ def channel_from_args(args):
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--protocol", choices=("per-method", "paper"), default="per-method",
+    p.add_argument("--protocol", choices=PROTOCOLS, default="per-method",
                    help="per-method: each method on weights trained with its own fusion (coff/weights/<method>); "
-                        "paper: one extractor (--weights) for every method")
+                        "paper: one extractor (--weights) for every method; broadcast: each method on the weights "
+                        "a vehicle runs (the wire codec, 3,500 steps each), fed the V2V nodes' message unless "
+                        "--message says otherwise")
     p.add_argument("--weights-dir", type=Path,
                    help="per-method: folder holding <method>/ run folders or <method>.safetensors (default: shipped)")
     p.add_argument("--weights", default="fcooper", help="paper protocol: the one extractor (shipped name or checkpoint)")
@@ -171,11 +173,19 @@ def _configs(args):
         raise ValueError(f"--min-points must be >= 0, got {args.min_points}")
     fusion_cfg = FusionConfig.from_yaml(args.fusion_config) if getattr(args, "fusion_config", None) else FusionConfig()
     cfg = EvalConfig(min_points=args.min_points, iou=getattr(args, "iou", "bev"), gt_rule=getattr(args, "gt_rule", "coff"),
-                     bootstrap=getattr(args, "bootstrap", 1000), message=_message(getattr(args, "message", "")),
+                     bootstrap=getattr(args, "bootstrap", 1000), message=_message(_message_spec(args)),
                      **_link(args),
                      sensitivity=not getattr(args, "no_studies", False),
                      senders_study=not getattr(args, "no_studies", False))
     return fusion_cfg, cfg
+
+
+def _message_spec(args) -> str:
+    """``--message``, or under ``--protocol broadcast`` the V2V nodes' message when none is given."""
+    from coff.v2v.share import BROADCAST_MESSAGE
+
+    spec = getattr(args, "message", "")
+    return spec or (BROADCAST_MESSAGE if getattr(args, "protocol", None) == "broadcast" else "")
 
 
 def _message(spec: str) -> str:

@@ -2,7 +2,9 @@
 
 ``per-method`` (default): every method runs on weights trained with its own fusion in the loop,
 shipped as ``coff/weights/<method>.safetensors`` (late fusion runs on the ego weights: each agent
-detects alone).  ``paper``: the CoFF paper's protocol, one extractor trained once (with maxout)
+detects alone).  ``broadcast``: the same, on the weights a vehicle really runs
+(:data:`coff.fusion.pipeline.BROADCAST_METHOD_WEIGHTS`: the wire codec, 3,500 steps for every method),
+and by default fed the V2V nodes' message (``coff.v2v.share.BROADCAST_MESSAGE``).  ``paper``: the CoFF paper's protocol, one extractor trained once (with maxout)
 and every fusion applied at inference.  Each detector runs with the sender alignment it was
 trained with (its config's ``fusion.align``) unless one is forced.  :func:`build_variants` lists
 the methods (:data:`coff.fusion.pipeline.METHODS`) and the studies' variants of CoFF.
@@ -13,15 +15,14 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from coff.eval.records import EvalConfig, Variant
+from coff.eval.records import PROTOCOLS, EvalConfig, Variant
 from coff.fusion.config import S_MODES, FusionConfig
-from coff.fusion.pipeline import METHOD_WEIGHTS, METHODS, trained_alignment
+from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS, METHOD_WEIGHTS, METHODS, trained_alignment
 from coff.geometry.grid import BEVGrid
 from coff.model.detector import load_detector
 
 TRAINED = "coff_trained"  # the paper protocol's extra column: CoFF on CoFF-trained weights
 X_PARAMS = ("t1", "t2", "c1", "c2", "x_max")  # the X constants the sensitivity study scales
-PROTOCOLS = ("per-method", "paper")
 PAPER_WEIGHTS = "fcooper"  # the paper protocol's one extractor: maxout-trained
 
 
@@ -82,7 +83,7 @@ def load_weight_set(protocol: str = "per-method", weights: str | Path = PAPER_WE
             sources["trained"] = trained_weights
     else:
         sources, method_key = {}, {}
-        for method, name in METHOD_WEIGHTS.items():
+        for method, name in (BROADCAST_METHOD_WEIGHTS if protocol == "broadcast" else METHOD_WEIGHTS).items():
             source = weights_path(name, weights_dir)
             # Methods whose weights are the same file share one detector (encoded once per frame).
             same = next((k for k, v in sources.items() if Path(v).resolve() == Path(source).resolve()), None)

@@ -23,6 +23,7 @@ KINDS = ("multilane", "intersection", "parking")  # the paper's three table rows
 SCENARIOS = (*KINDS, "all")
 BINS = ("near", "far")
 GT_RULES = ("coff", "opencood")
+PROTOCOLS = ("per-method", "paper", "broadcast")  # which weights run each method (coff/eval/protocols.py)
 
 
 @dataclass

@@ -13,22 +13,28 @@ S_MODES = ("relative", "mean_l2", "per_channel")
 X_SCOPES = ("sender", "cell")
 ALIGNMENTS = ("features", "points")
 RESAMPLING = ("bilinear", "nearest")
+# The paper's X / Y constants, tuned on the paper's network and data: FusionConfig.paper().
+PAPER_CONSTANTS = {"t1": 0.15, "t2": 0.30, "c1": 1.2, "c2": 1.5, "x_max": 1.8, "y": 2.0}
 
 
 @dataclass
 class FusionConfig:
     """Constants of CoFF's X / Y rule, sender selection and box-level (late) fusion."""
 
-    # How S is measured (docs/fusion.md): "mean_l2" = the paper's text (mean over overlap cells of
-    # the L2 distance between the two feature vectors, one S); "per_channel" = the paper's equation
-    # (||F1_c - F2_c||_2 / A_o for each channel c, one S and one X per channel).
-    s_mode: str = "mean_l2"
-    t1: float = 0.15  # S threshold between the first and second branch of X
-    t2: float = 0.30  # S threshold above which X is constant
+    # How S is measured (docs/fusion.md, "Which S"): "relative" = the scale-free reading, the mean over
+    # the overlap of ||F1 - F2|| / (||F1|| + ||F2||) in [0, 1]; "mean_l2" = the paper's text (mean over
+    # overlap cells of the L2 distance between the two feature vectors, one S); "per_channel" = the
+    # paper's equation (||F1_c - F2_c||_2 / A_o for each channel c, one S and one X per channel).
+    # The defaults are `coff calibrate`'s choice on the simulator's validation frames with the relative
+    # S (docs/training/calib_coff_relative.yaml): under the paper's constants (PAPER_CONSTANTS, tuned
+    # on another network's feature scale) X is one value for nearly every sender (docs/fusion.md).
+    s_mode: str = "relative"
+    t1: float = 0.346  # S threshold between the first and second branch of X
+    t2: float = 0.346  # S threshold above which X is constant (t1 = t2: the middle branch is empty)
     c1: float = 1.2  # X = S / (A_o/A) + c1 when S < t1
     c2: float = 1.5  # X = S / (A_o/A) + c2 when t1 <= S < t2
-    x_max: float = 1.8  # X when S >= t2
-    y: float = 2.0  # Y, multiplies the whole fused map (coff_noenh uses 1)
+    x_max: float = 1.5  # X when S >= t2
+    y: float = 2.5  # Y, multiplies the whole fused map (coff_noenh uses 1)
     # Where X is measured (docs/fusion.md, "Extension, not the paper's CoFF: X per cell"): "sender" =
     # the paper, one X per sender over its whole overlap; "cell" = an extension, not the paper's CoFF:
     # S and A_o/A in the x_window x x_window cells around each overlap cell, one X per cell.
@@ -73,6 +79,11 @@ class FusionConfig:
             raise ValueError("FusionConfig.max_senders must be >= 0")
         if not 0 <= self.nms_iou <= 1:
             raise ValueError("FusionConfig.nms_iou must lie in [0, 1]")
+
+    @classmethod
+    def paper(cls, **overrides) -> "FusionConfig":
+        """The paper's CoFF: S as its text reads it (mean_l2) and its constants (coff/configs/fusion_paper.yaml)."""
+        return cls(**{"s_mode": "mean_l2", **PAPER_CONSTANTS, **overrides})
 
     @classmethod
     def from_dict(cls, values: dict, source: str = "<dict>") -> "FusionConfig":

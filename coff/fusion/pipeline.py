@@ -44,6 +44,10 @@ TRAINABLE_METHODS = ("ego", "early", "fcooper", "coff_noenh", "coff", "attfuse")
 # fusion runs the ego detector on every agent.
 METHOD_WEIGHTS = {"ego": "ego", "late": "ego", "early": "early", "fcooper": "fcooper",
                   "coff_noenh": "coff_noenh", "coff": "coff", "attfuse": "attfuse"}
+# What a vehicle really runs (issues #19, #20; docs/training.md "The codec stage"): the feature methods
+# with the wire codec, ego and early through the same 600-step stage without one; 3,500 steps each.
+BROADCAST_METHOD_WEIGHTS = {"ego": "ego_3500", "late": "ego_3500", "early": "early_3500", "fcooper": "fcooper_c32",
+                            "coff_noenh": "coff_noenh_c32", "coff": "coff_c32", "attfuse": "attfuse_c32"}
 
 
 def trained_alignment(weights) -> str:

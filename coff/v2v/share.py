@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from coff.eval.bandwidth import SIGNATURE_BYTES
+from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS
 from coff.fusion.warp import warp_batch
 from coff.geometry.grid import BEVGrid
 from coff.v2v.message import (COMPRESSIONS, DEFAULT_COMPRESSION, DEFAULT_ENCODING, ENCODINGS, MessageHeader,
@@ -32,7 +33,8 @@ ALL_CELLS = "occupied"  # the header's ``cells`` of a message without selection
 # What the V2V nodes send by default (issue #20, docs/benchmarks.md "Message settings"): int8 values of the
 # cells near what the sender's own head scores a car >= 0.15, on the codec weights of BROADCAST_WEIGHTS
 BROADCAST_ENCODING, BROADCAST_SELECT = "sparse8", "0.15:2"
-BROADCAST_WEIGHTS = {"ego": "ego", "fcooper": "fcooper_c32", "coff": "coff_c32", "attfuse": "attfuse_c32"}
+BROADCAST_MESSAGE = f"{BROADCAST_ENCODING},select={BROADCAST_SELECT}"
+BROADCAST_WEIGHTS = {m: BROADCAST_METHOD_WEIGHTS[m] for m in ("ego", "fcooper", "coff", "attfuse")}  # the nodes' --fusion
 
 
 @dataclass(frozen=True)

@@ -3,9 +3,9 @@ import math
 
 import numpy as np
 
-from coff.eval.calibrate import (PAPER_CONSTANTS, CalibrationResult, SearchResult, candidate_grid,
+from coff.eval.calibrate import (CalibrationResult, SearchResult, candidate_grid,
                                  coordinate_search, valid_constants, write_calibration)
-from coff.fusion.config import FusionConfig
+from coff.fusion.config import PAPER_CONSTANTS, FusionConfig
 
 START = dict(PAPER_CONSTANTS)
 
@@ -71,10 +71,26 @@ def test_threshold_candidates_follow_the_observed_s():
 
 
 def test_written_yaml_is_a_fusion_config(tmp_path):
-    calibrated = FusionConfig(s_mode="per_channel", t1=0.01, t2=0.02, c1=1.0, c2=1.8, x_max=2.2, y=3.0)
+    calibrated = FusionConfig.paper(s_mode="per_channel", t1=0.01, t2=0.02, c1=1.0, c2=1.8, x_max=2.2, y=3.0)
     result = CalibrationResult(calibrated, SearchResult({}, 0.5, [({}, 0.4)]), {"paper": 0.4, "calibrated": 0.5},
                                {"paper": {"all": {"ap": float("nan")}}}, {"n": 3})
     path = write_calibration(result, tmp_path / "calib.yaml")
     loaded = FusionConfig.from_yaml(path)
     assert loaded == calibrated
     assert "null" in path.read_text()  # NaN written as null, not .nan
+
+
+def test_defaults_are_the_shipped_calibration_and_the_paper_config_is_the_papers():
+    """FusionConfig()'s X / Y constants are `coff calibrate`'s record, not numbers typed twice."""
+    from pathlib import Path
+
+    import yaml
+
+    root = Path(__file__).resolve().parents[2]
+    record = yaml.safe_load((root / "docs/training/calib_coff_relative.yaml").read_text())["calibration"]
+    default = FusionConfig()
+    assert default.s_mode == record["s_mode"] == "relative"
+    assert {k: getattr(default, k) for k in record["calibrated"]} == record["calibrated"]
+    assert record["paper"] == PAPER_CONSTANTS
+    paper = FusionConfig.from_yaml(root / "coff/configs/fusion_paper.yaml")
+    assert paper == FusionConfig.paper() and paper.s_mode == "mean_l2" and paper.x_max == 1.8

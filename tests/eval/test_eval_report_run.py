@@ -175,7 +175,8 @@ def test_s_distribution_comes_from_the_shipped_weights_only(detector):
     run = run_experiments(detector, frames, fusion_cfg, cfg, trained_detector=detector, progress=False)
     assert "coff_trained" in run.records[0].detections
     sd = s_distribution(run.records, run, fusion_cfg)
-    assert sd["mean_l2"]["variant"] == "coff" and sd["per_channel"]["variant"] == "coff_per_channel"
+    assert sd["relative"]["variant"] == "coff" and sd["mean_l2"]["variant"] == "coff_mean_l2"  # the default S runs as "coff"
+    assert sd["per_channel"]["variant"] == "coff_per_channel"
 
 
 def test_improvement_and_range_on_hand_built_records():

@@ -98,7 +98,7 @@ def small_summaries() -> dict:
     """Three small runs: the paper protocol with its studies, per-method weights under a PGD attack, and
     a confident detector whose senders the agreement gate drops (one of two, or all)."""
     torch.set_num_threads(1)
-    fusion_cfg, defence = FusionConfig(), DefenceConfig()
+    fusion_cfg, defence = FusionConfig.paper(), DefenceConfig()  # the golden run predates the calibrated defaults
     paper_cfg = EvalConfig(y_values=(1.0, 3.0), x_scales=(0.5,), bootstrap=30)
     paper = paper_weights(_detector(0), trained_detector=_detector(1))
     run = run_experiments(paper, _frames(), fusion_cfg, paper_cfg, progress=False, defence=defence)

@@ -65,7 +65,7 @@ def test_hand_computed_relative_window():
     assert s[0, 0].tolist() == pytest.approx([0.25, 0.5, 0.5, 0.5, 0.0])
     # the window's in-map cells: 2, 3, 3, 3 at the first four; overlap cells in it: 2, 3, 3, 2
     assert share[0, 0].tolist() == pytest.approx([1.0, 1.0, 1.0, 2 / 3, 0.0])
-    x, _ = cell_enhancement_x(receiver, sender, mask, FusionConfig(s_mode="relative", x_scope="cell", x_window=3))
+    x, _ = cell_enhancement_x(receiver, sender, mask, FusionConfig.paper(s_mode="relative", x_scope="cell", x_window=3))
     assert x[0, 0].tolist() == pytest.approx([0.25 + 1.5, 1.8, 1.8, 1.8, 0.0])  # 0 outside: never used
 
 
@@ -105,7 +105,7 @@ def test_cell_x_is_differentiable_where_the_papers_is():
     grads = {}
     for scope, window in (("sender", 9), ("cell", WHOLE_MAP), ("cell", 3)):
         f1, f2 = receiver.clone().requires_grad_(), sender.clone().requires_grad_()
-        cfg = FusionConfig(s_mode="relative", x_scope=scope, x_window=window)
+        cfg = FusionConfig.paper(s_mode="relative", x_scope=scope, x_window=window)
         fused, _ = CoFFFusion(cfg).fuse_with_info(f1, [f2], [mask])
         fused.square().sum().backward()
         assert torch.isfinite(f1.grad).all() and torch.isfinite(f2.grad).all()
@@ -118,7 +118,7 @@ def test_cell_x_is_differentiable_where_the_papers_is():
 def test_empty_overlap_leaves_the_receiver_times_y():
     receiver, sender, _ = sparse_pair(2)
     empty = torch.zeros(H, W, dtype=torch.bool)
-    cfg = FusionConfig(s_mode="relative", x_scope="cell", x_window=5)
+    cfg = FusionConfig.paper(s_mode="relative", x_scope="cell", x_window=5)
     fused, [info] = CoFFFusion(cfg).fuse_with_info(receiver, [sender * 0], [empty])
     assert torch.equal(fused, receiver * cfg.y)
     assert info.overlap_cells == 0 and info.s.size == 0 and info.x.size == 0
@@ -128,7 +128,7 @@ def test_empty_overlap_leaves_the_receiver_times_y():
 
 def test_both_maps_empty_in_the_overlap():
     receiver, mask = torch.zeros(3, H, W), torch.ones(H, W, dtype=torch.bool)
-    x, s = cell_enhancement_x(receiver, receiver.clone(), mask, FusionConfig(s_mode="relative", x_scope="cell"))
+    x, s = cell_enhancement_x(receiver, receiver.clone(), mask, FusionConfig.paper(s_mode="relative", x_scope="cell"))
     assert torch.equal(s, torch.zeros(1, H, W, dtype=torch.float64))
     assert torch.allclose(x, torch.full((1, H, W), 1.2, dtype=torch.float64))
 

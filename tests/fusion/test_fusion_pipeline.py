@@ -105,8 +105,8 @@ def test_identical_sender_fcooper_is_receiver_and_coff_is_x_times_y(detector):
         receiver_map = fuse_frame(detector, frame, "ego", FusionConfig())
         assert torch.count_nonzero(receiver_map) > 0
         assert torch.equal(fuse_frame(detector, frame, "fcooper", FusionConfig()), receiver_map)
-        for s_mode in ("mean_l2", "per_channel"):
-            fused, [info] = fuse_frame_with_info(detector, frame, "coff", FusionConfig(s_mode=s_mode))
+        for s_mode in ("relative", "mean_l2", "per_channel"):
+            fused, [info] = fuse_frame_with_info(detector, frame, "coff", FusionConfig.paper(s_mode=s_mode))
             assert np.all(info.s == 0) and np.allclose(info.x, 1.2)  # S = 0 -> X = 0 / (A_o/A) + c1
             assert torch.allclose(fused, 2.0 * 1.2 * receiver_map)  # features >= 0: max(F, 1.2F) = 1.2F
         noenh = fuse_frame(detector, frame, "coff_noenh", FusionConfig())

@@ -45,7 +45,7 @@ def pair_with_s(s_values: list[float], mode: str) -> tuple[torch.Tensor, torch.T
                                            (0.15, 0.15 / 0.5 + 1.5), (0.3, 1.8), (0.9, 1.8), (0.0, 1.2)])
 def test_x_branches_mean_l2(s, expected_x):
     f1, f2, mask = pair_with_s([s], "mean_l2")
-    fused, [info] = CoFFFusion(FusionConfig(s_mode="mean_l2")).fuse_with_info(f1, [f2], [mask])
+    fused, [info] = CoFFFusion(FusionConfig.paper()).fuse_with_info(f1, [f2], [mask])
     assert info.overlap_cells == 50 and info.overlap_fraction == 0.5
     assert info.s == pytest.approx([s], abs=1e-6)
     assert info.x == pytest.approx([expected_x], abs=1e-5)
@@ -56,7 +56,7 @@ def test_x_branches_mean_l2(s, expected_x):
 def test_x_branches_per_channel_one_x_per_channel():
     s_values = [0.1, 0.2, 0.5, 0.0]
     f1, f2, mask = pair_with_s(s_values, "per_channel")
-    fused, [info] = CoFFFusion(FusionConfig(s_mode="per_channel")).fuse_with_info(f1, [f2], [mask])
+    fused, [info] = CoFFFusion(FusionConfig.paper(s_mode="per_channel")).fuse_with_info(f1, [f2], [mask])
     expected_x = [0.1 / 0.5 + 1.2, 0.2 / 0.5 + 1.5, 1.8, 1.2]
     assert info.s == pytest.approx(s_values, abs=1e-6)
     assert info.x == pytest.approx(expected_x, abs=1e-5)
@@ -70,19 +70,19 @@ def test_tiny_hand_example_both_modes():
     f1 = torch.tensor([[[1.0, 0.0, 3.0, 0.0]], [[0.0, 0.0, 0.0, 0.0]]])  # (2, 1, 4)
     f2 = torch.tensor([[[0.8, 0.6, 9.0, 9.0]], [[0.0, 0.0, 9.0, 9.0]]])
     # mean_l2: cell distances 0.2 and 0.6 -> S = 0.4 -> X = 1.8
-    fused, [info] = CoFFFusion(FusionConfig(s_mode="mean_l2")).fuse_with_info(f1, [f2], [mask])
+    fused, [info] = CoFFFusion(FusionConfig.paper()).fuse_with_info(f1, [f2], [mask])
     assert info.s == pytest.approx([0.4]) and info.x == pytest.approx([1.8])
     # ch0: max(1, 1.44) = 1.44, max(0, 1.08) = 1.08, outside overlap F3 = 3, 0; all x 2
     assert torch.allclose(fused[0, 0], torch.tensor([2.88, 2.16, 6.0, 0.0]))
     assert torch.equal(fused[1], torch.zeros(1, 4))  # zero background stays zero after Y
     # per_channel: S_0 = sqrt(0.2^2 + 0.6^2) / 2 = 0.3162 -> X = 1.8; S_1 = 0 -> X = 0 / 0.5 + 1.2
-    _, [info] = CoFFFusion(FusionConfig(s_mode="per_channel")).fuse_with_info(f1, [f2], [mask])
+    _, [info] = CoFFFusion(FusionConfig.paper(s_mode="per_channel")).fuse_with_info(f1, [f2], [mask])
     assert info.s == pytest.approx([math.sqrt(0.4) / 2, 0.0], abs=1e-6)
     assert info.x == pytest.approx([1.8, 1.2])
     # receiver wins where it is larger: F1 = 3 vs X F2 = 0.9 * 1.8 at a cell
     f2_small = f2.clone()
     f2_small[0, 0, 0] = 0.5  # distances 0.5, 0.6 -> S = 0.55 -> X = 1.8; max(1, 0.9) = 1
-    fused, _ = CoFFFusion(FusionConfig(s_mode="mean_l2")).fuse_with_info(f1, [f2_small], [mask])
+    fused, _ = CoFFFusion(FusionConfig.paper()).fuse_with_info(f1, [f2_small], [mask])
     assert fused[0, 0, 0].item() == pytest.approx(2.0)
 
 
@@ -101,8 +101,9 @@ def test_y_factor_outside_overlap_and_noenh():
 def test_empty_overlap_returns_receiver_times_y():
     f1, f2 = torch.rand(3, H, W), torch.rand(3, H, W)
     empty = torch.zeros(H, W, dtype=torch.bool)
-    fused, [info] = CoFFFusion(FusionConfig()).fuse_with_info(f1, [f2], [empty])
-    assert torch.allclose(fused, 2.0 * f1)
+    cfg = FusionConfig()
+    fused, [info] = CoFFFusion(cfg).fuse_with_info(f1, [f2], [empty])
+    assert torch.allclose(fused, cfg.y * f1)
     assert info.overlap_cells == 0 and info.s.size == 0 and info.x.size == 0
 
 
@@ -132,7 +133,7 @@ def random_senders(seed: int, count: int = 3):
 @pytest.mark.parametrize("s_mode", ["mean_l2", "per_channel"])
 def test_multi_sender_rule_and_order_independence(s_mode):
     f1, senders, masks = random_senders(2)
-    strategy = CoFFFusion(FusionConfig(s_mode=s_mode))
+    strategy = CoFFFusion(FusionConfig.paper(s_mode=s_mode))
     fused, infos = strategy.fuse_with_info(f1, senders, masks)
     # rule: X_k from F1 vs F2_k over mask k; max(F1, X_k F2_k over the masks covering a cell); x Y
     expected = f1.clone()
@@ -173,7 +174,7 @@ def test_bad_inputs_raise():
 
 
 def test_config_yaml_round_trip_and_unknown_key(tmp_path):
-    cfg = FusionConfig(s_mode="per_channel", y=1.5, max_senders=2, comm_range_m=70.0)
+    cfg = FusionConfig.paper(s_mode="per_channel", y=1.5, max_senders=2, comm_range_m=70.0)
     path = tmp_path / "fusion.yaml"
     cfg.to_yaml(path)
     assert FusionConfig.from_yaml(path) == cfg
@@ -221,7 +222,7 @@ def test_relative_s_lies_in_unit_interval_and_picks_the_paper_branches():
         b = torch.relu(torch.randn((8, 6, 6), generator=gen))
         mask = torch.rand((6, 6), generator=gen) > 0.2
         assert 0.0 <= float(similarity(a, b, mask, "relative")) <= 1.0
-    cfg = FusionConfig(s_mode="relative")
+    cfg = FusionConfig.paper(s_mode="relative")
     assert math.isclose(float(enhancement_x(torch.tensor([0.1]), 0.5, cfg)), 0.1 / 0.5 + 1.2, rel_tol=1e-6)
     assert math.isclose(float(enhancement_x(torch.tensor([0.2]), 0.5, cfg)), 0.2 / 0.5 + 1.5, rel_tol=1e-6)
     assert math.isclose(float(enhancement_x(torch.tensor([0.6]), 0.5, cfg)), cfg.x_max, rel_tol=1e-6)
