@@ -51,3 +51,32 @@ def test_paper_protocol_runs_one_extractor_for_every_method(tmp_path):
     assert "coff_trained" not in without.method_key
     with pytest.raises(ValueError, match="protocol"):
         load_weight_set("best-of")
+
+
+def test_broadcast_runs_what_a_vehicle_runs_with_equal_budgets_and_the_nodes_message(tmp_path):
+    import argparse
+
+    from coff.eval.commands import _configs
+    from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS
+    import yaml
+
+    from coff.model.detector import resolve_weights
+    from coff.v2v.share import BROADCAST_MESSAGE, BROADCAST_WEIGHTS
+
+    names = sorted(set(BROADCAST_METHOD_WEIGHTS.values()))
+    for k, name in enumerate(names):
+        _save(tmp_path / name, "features", k)
+    weights, context = load_weight_set("broadcast", weights_dir=tmp_path)
+    assert context["protocol"] == "broadcast"
+    assert {m: weights.key(m) for m in BROADCAST_METHOD_WEIGHTS} == BROADCAST_METHOD_WEIGHTS
+    assert BROADCAST_WEIGHTS["ego"] == BROADCAST_METHOD_WEIGHTS["late"]  # the nodes' late fusion: the same ego
+    # the shipped files: one budget for every method, a codec exactly where a map is sent
+    for method, name in BROADCAST_METHOD_WEIGHTS.items():
+        cfg = yaml.safe_load(resolve_weights(name)[1].read_text())
+        assert cfg["train"]["total_steps"] == 3500, name
+        assert bool(cfg["model"].get("wire_channels")) == (method not in ("ego", "late", "early")), name
+    args = argparse.Namespace(min_points=1, protocol="broadcast", message="", link_mbps=None, link_delay_ms=0.0,
+                              link_loss=0.0, link_budget_ms=60.0)
+    assert _configs(args)[1].message == _configs(argparse.Namespace(**{**vars(args), "message": BROADCAST_MESSAGE,
+                                                                        "protocol": "per-method"}))[1].message != ""
+    assert _configs(argparse.Namespace(**{**vars(args), "protocol": "per-method"}))[1].message == ""
