@@ -124,6 +124,23 @@ def scale_frame(frame: CoopFrame, scale: float) -> CoopFrame:
     return _apply(frame, [_scaling(scale)])
 
 
+def rotate_senders(frame: CoopFrame, rng: np.random.Generator, max_deg: float) -> CoopFrame:
+    """Turn each sender's sensor frame by its own uniform angle in [-max_deg, max_deg] about z.
+
+    The world, the GT and the receiver stay as they are (``T' = T R^-1`` per sender), so only the
+    frame in which each sender encodes its map changes: under ``align: features`` the receiver then
+    warps maps made at every relative heading, not only the scenarios' 0 / 90 / 180 degrees.  What
+    falls in the sender's grid changes with the turn, as it would for a sender heading that way.
+    """
+    def turned(agent: AgentObservation) -> AgentObservation:
+        theta = math.radians(float(rng.uniform(-max_deg, max_deg)))
+        R, R_inv = rot_z(theta), rot_z(-theta)
+        return dataclasses.replace(agent, pose=agent.pose @ R_inv, points=_linear_points(agent.points, R[:3, :3]),
+                                   true_pose=None if agent.true_pose is None else agent.true_pose @ R_inv)
+
+    return dataclasses.replace(frame, agents=[frame.receiver] + [turned(a) for a in frame.senders])
+
+
 def augment_frame(frame: CoopFrame, rng: np.random.Generator, flip_prob: float = 0.5,
                   rot_range: tuple[float, float] = (-math.pi / 4, math.pi / 4),
                   scale_range: tuple[float, float] = (0.95, 1.05)) -> CoopFrame:

@@ -19,7 +19,7 @@ from coff.eval.heading import ap_by_relative_heading
 from coff.eval.ranges import range_summaries
 from coff.eval.records import (BINS, KINDS, SCENARIOS, EvalConfig, ExperimentRun, FrameRecord, by_scenario,
                                evaluate_records, finite, metric_frames)
-from coff.fusion.config import FusionConfig
+from coff.fusion.config import PAPER_CONSTANTS, FusionConfig
 from coff.fusion.pipeline import MAP_METHODS
 from coff.geometry.iou import bev_iou
 
@@ -198,6 +198,12 @@ def target_hit_rate(records: Sequence[FrameRecord], variant: str, targets: dict,
 
 # ----------------------------------------------------------------------------- studies
 
+def constants_label(fusion_cfg: FusionConfig) -> str:
+    """The sensitivity table's row of the run's own X / Y constants."""
+    paper = all(getattr(fusion_cfg, k) == v for k, v in PAPER_CONSTANTS.items())
+    return "paper constants" if paper else "the run's constants (unscaled)"
+
+
 def studies(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, coff_all: dict) -> dict:
     """metrics.json ``senders``, ``sensitivity`` and ``s_mode``: the variants beside the main methods."""
     records, variants = run.records, run.variants
@@ -209,7 +215,7 @@ def studies(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, coff_
     sensitivity = {group: {v.label: evaluate_records(records, v.name, cfg) for v in variants if v.group == group}
                    for group in ("y", "x")}
     if sensitivity["x"]:
-        sensitivity["x"]["paper constants"] = coff_all
+        sensitivity["x"][constants_label(fusion_cfg)] = coff_all
     s_modes = {v.label: evaluate_records(records, v.name, cfg) for v in variants if v.group == "s_mode"}
     s_modes[f"s_mode={fusion_cfg.s_mode} (default)"] = coff_all
     return {"senders": senders, "sensitivity": sensitivity, "s_mode": s_modes}

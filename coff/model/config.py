@@ -138,6 +138,9 @@ class TrainConfig:
     intensity_jitter: float = 0.0  # sigma of the log intensity gain (per agent) and noise (per point: sigma/2)
     gt_sampling: int = 0  # objects pasted per frame by GT sampling (SECOND copy-paste)
     gt_bank_frames: int = 200  # training frames, evenly spaced over the set, the GT-sampling bank is cut from
+    # each sender's sensor frame turns by its own uniform angle in [-d, d] degrees (world and GT unchanged;
+    # coff.data.augment.rotate_senders), so the RPN learns warped maps at every relative heading
+    sender_rotation_deg: float = 0.0
     cache_gb: float = 0.0  # keep read frames in memory up to this many GB of points (0: read every time)
     # top-level detector modules kept as they are (weights and BatchNorm statistics), e.g. the extractor
     # (voxelizer, encoder, backbone) while a wire codec and the RPN learn
@@ -173,6 +176,9 @@ class TrainConfig:
         if not (math.isfinite(self.intensity_jitter) and self.intensity_jitter >= 0):
             raise ValueError(f"TrainConfig.intensity_jitter must be a finite number >= 0 (0: off), "
                              f"got {self.intensity_jitter!r}")
+        if not 0 <= self.sender_rotation_deg <= 180:  # also rejects NaN
+            raise ValueError(f"TrainConfig.sender_rotation_deg must be in [0, 180] (0: off), "
+                             f"got {self.sender_rotation_deg!r}")
         if not (math.isfinite(self.cache_gb) and self.cache_gb >= 0):
             raise ValueError(f"TrainConfig.cache_gb must be a finite number >= 0 (0: no cache), got {self.cache_gb!r}")
         if not (math.isfinite(self.ckpt_minutes) and self.ckpt_minutes >= 0):

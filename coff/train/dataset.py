@@ -22,22 +22,25 @@ from coff.geometry.grid import BEVGrid
 
 @dataclass(frozen=True)
 class Realism:
-    """The augmentations that make simulated frames look like real ones (0: off; TrainConfig's fields)."""
+    """The augmentations beyond flip / rotate / scale (0: off; TrainConfig's fields): those that make
+    simulated frames look like real ones, and the senders' own turn."""
 
     point_drop: float = 0.0  # each agent loses a share in [0, point_drop] of its points
     intensity_jitter: float = 0.0  # sigma of the log intensity gain
     gt_sampling: int = 0  # bank objects pasted per frame
     gt_bank_frames: int = 200  # training frames, evenly spaced, the bank is cut from
+    sender_rotation_deg: float = 0.0  # each sender's frame turns by up to this (coff.data.augment.rotate_senders)
 
     @classmethod
     def of(cls, train_cfg) -> "Realism":
-        return cls(train_cfg.point_drop, train_cfg.intensity_jitter, train_cfg.gt_sampling, train_cfg.gt_bank_frames)
+        return cls(train_cfg.point_drop, train_cfg.intensity_jitter, train_cfg.gt_sampling, train_cfg.gt_bank_frames,
+                   train_cfg.sender_rotation_deg)
 
 
 class TrainFrames(torch.utils.data.Dataset):
     """Wraps a frame sequence; ``dataset[(i, epoch)]`` is frame i, augmented if enabled.
 
-    Augmentation order: GT sampling, flip/rotate/scale, point drop, intensity jitter, all drawn
+    Augmentation order: GT sampling, flip/rotate/scale, sender turn, point drop, intensity jitter, all drawn
     from one rng seeded by (seed, epoch, index).  An augmentation left at 0 draws nothing, so the
     frames of a run without it are those of coff before it existed.
     """
@@ -78,6 +81,8 @@ class TrainFrames(torch.utils.data.Dataset):
         if real.gt_sampling > 0:
             frame = paste_objects(frame, rng, self.object_bank(), real.gt_sampling)
         frame = aug.augment_frame(frame, rng)
+        if real.sender_rotation_deg > 0:
+            frame = aug.rotate_senders(frame, rng, real.sender_rotation_deg)
         if real.point_drop > 0:
             frame = aug.drop_points(frame, rng, real.point_drop)
         if real.intensity_jitter > 0:

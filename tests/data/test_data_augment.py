@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from coff.data.augment import augment_frame, flip_frame, rotate_frame, scale_frame
+from coff.data.augment import augment_frame, flip_frame, rotate_frame, rotate_senders, scale_frame
 from coff.data.types import AgentObservation, CoopFrame, GroundTruth
 from coff.geometry.boxes import points_in_boxes, transform_boxes
 from coff.geometry.transforms import pose_to_matrix, sender_to_receiver, transform_points
@@ -95,3 +95,24 @@ def test_world_rules_and_input_untouched():
     assert np.array_equal(frame.agents[0].points, points0)
     assert np.array_equal(scaled.agents[0].points[:, 3], points0[:, 3])
     assert scaled.gt.visibility[1].tolist() == list(range(5))
+
+
+def test_rotate_senders_turns_each_sender_frame_alone_and_keeps_the_world():
+    frame = _frame(3)
+    out = rotate_senders(frame, np.random.default_rng(0), 90.0)
+    assert out.receiver is frame.receiver and np.array_equal(out.gt.boxes, frame.gt.boxes)
+    # every sender point lands where it was, in the world and so in the receiver frame (what the warp uses)
+    for before, after in zip(_senders_in_receiver(frame), _senders_in_receiver(out)):
+        np.testing.assert_allclose(after, before, atol=2e-4)
+    angles = []
+    for old, new in zip(frame.senders, out.senders):
+        turn = np.linalg.inv(old.pose) @ new.pose  # R^-1: a pure turn about z, by at most 90 degrees
+        np.testing.assert_allclose(turn[:3, 3], 0, atol=1e-9)
+        np.testing.assert_allclose(turn[2, :3], [0, 0, 1], atol=1e-12)
+        angles.append(math.degrees(math.atan2(turn[1, 0], turn[0, 0])))
+        np.testing.assert_allclose(np.linalg.inv(old.true_pose) @ new.true_pose, turn, atol=1e-12)
+        # in its own frame the sender's points did turn (so its map is encoded at another heading)
+        assert not np.allclose(new.points[:, :2], old.points[:, :2], atol=1e-3)
+    assert all(0 < abs(a) <= 90 for a in angles) and len(set(np.round(angles, 6))) == len(angles)
+    for before, after in zip(_membership(frame), _membership(out)):  # every point keeps its box
+        assert np.array_equal(after, before)
