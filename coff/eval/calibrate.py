@@ -27,6 +27,7 @@ from coff.eval.ground_truth import counted_gt
 from coff.eval.received import selected_senders
 from coff.eval.records import EvalConfig, FrameRecord, evaluate_records, scenario_kind
 from coff.fusion.config import PAPER_CONSTANTS, FusionConfig
+from coff.fusion.coff import enhancement_x
 from coff.fusion.pipeline import fuse_maps
 
 CALIBRATED_KEYS = tuple(PAPER_CONSTANTS)
@@ -55,7 +56,8 @@ def coordinate_search(objective: Callable[[dict], float], start: dict[str, float
 
     Each parameter takes the best of its candidates with the others held at their current best;
     a candidate must beat the current score strictly (ties keep the earlier value, so the start
-    wins ties).  Stops early when a pass changes nothing.  Scores are memoised.
+    wins ties; a start that ``is_valid`` rejects loses to any valid candidate).  Stops early when a
+    pass changes nothing.  Scores are memoised.
     """
     seen: dict[tuple, float] = {}
     history: list[tuple[dict[str, float], float]] = []
@@ -70,6 +72,8 @@ def coordinate_search(objective: Callable[[dict], float], start: dict[str, float
 
     best = dict(start)
     best_score = score_of(best)
+    if is_valid is not None and not is_valid(best):
+        best_score = -math.inf  # the start is scored (and recorded) but any valid trial replaces it
     total = rounds * sum(len(v) for v in candidates.values())
     bar = tqdm(total=total, desc="calibrate", disable=not progress, unit="cand")
     for _ in range(rounds):
@@ -186,9 +190,9 @@ def ap_objective(detector, cached: Sequence[CachedFrame], base: FusionConfig, cf
     return objective
 
 
-def observed_s(detector, cached: Sequence[CachedFrame], base: FusionConfig) -> np.ndarray:
-    """Every S of every sender (and channel) on the cached frames under ``base.s_mode``."""
-    values = []
+def observed_senders(detector, cached: Sequence[CachedFrame], base: FusionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Every S of every sender (and channel) on the cached frames under ``base.s_mode``, with its A_o/A."""
+    values, shares = [], []
     for frame in cached:
         if len(frame.cells) < 2:
             continue
@@ -196,8 +200,34 @@ def observed_s(detector, cached: Sequence[CachedFrame], base: FusionConfig) -> n
         with torch.no_grad():
             _, infos = fuse_maps(maps[0], list(maps[1:]), frame.transforms, detector.cfg.grid, "coff", base)
         for info in infos:
-            values.extend(np.ravel(info.s).tolist())
-    return np.asarray(values, dtype=float)
+            s = np.ravel(info.s).tolist()
+            values.extend(s)
+            shares.extend([info.overlap_fraction] * len(s))
+    return np.asarray(values, dtype=float), np.asarray(shares, dtype=float)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """Whether X decides on the validation senders: no branch holds more than ``max_branch_share`` of
+    them and X's spread (p90 - p10) is at least ``min_x_spread`` (issue #18: a constant X is F-Cooper
+    with a gain).  ``max_branch_share`` 1 and ``min_x_spread`` 0 accept every rule."""
+
+    max_branch_share: float = 0.8
+    min_x_spread: float = 0.2
+
+    def measure(self, params: dict, s: np.ndarray, shares: np.ndarray) -> dict:
+        """Branch shares (S < t1 / middle / S >= t2) and X's p10, p90 and spread under ``params``."""
+        if len(s) == 0:
+            return {"branches": [0.0, 0.0, 0.0], "x_p10": None, "x_p90": None, "x_spread": 0.0}
+        cfg = FusionConfig(**{k: params[k] for k in CALIBRATED_KEYS})
+        x = enhancement_x(torch.as_tensor(s), torch.as_tensor(shares), cfg).numpy()
+        low, high = s < cfg.t1, s >= cfg.t2
+        p10, p90 = np.percentile(x, [10, 90])
+        return {"branches": [float(low.mean()), float((~low & ~high).mean()), float(high.mean())],
+                "x_p10": float(p10), "x_p90": float(p90), "x_spread": float(p90 - p10)}
+
+    def holds(self, measured: dict) -> bool:
+        return max(measured["branches"]) <= self.max_branch_share and measured["x_spread"] >= self.min_x_spread
 
 
 @dataclass
@@ -207,27 +237,38 @@ class CalibrationResult:
     validate: dict  # AP on the validation split: paper vs calibrated
     test: dict  # near/far/all blocks on the test split: paper vs calibrated (+ fcooper)
     s_observed: dict
+    decision: dict = field(default_factory=dict)  # the Decision asked for, and what paper / calibrated give
 
     def to_dict(self) -> dict:
         return {"calibrated": {k: getattr(self.calibrated, k) for k in CALIBRATED_KEYS},
                 "paper": dict(PAPER_CONSTANTS), "s_mode": self.calibrated.s_mode,
                 "validate_ap": self.validate, "test": self.test, "s_observed": self.s_observed,
-                "candidates_tried": len(self.search.history)}
+                "decision": self.decision, "candidates_tried": len(self.search.history)}
 
 
 def calibrate(detector, val_frames: Sequence[CachedFrame], test_frames: Sequence[CachedFrame],
               base: FusionConfig | None = None, cfg: EvalConfig | None = None, rounds: int = 2,
-              candidates: dict[str, Sequence[float]] | None = None, progress: bool = True) -> CalibrationResult:
-    """Coordinate search of CoFF's constants on ``val_frames``; paper vs calibrated on ``test_frames``."""
+              candidates: dict[str, Sequence[float]] | None = None, progress: bool = True,
+              decision: Decision = Decision()) -> CalibrationResult:
+    """Coordinate search of CoFF's constants on ``val_frames``; paper vs calibrated on ``test_frames``.
+
+    Only constants under which X decides (``decision``) on the validation senders can be chosen; if
+    no candidate tried lets it decide, the paper's stay and ``decision["calibrated"]["holds"]`` is False.
+    """
     base = base or FusionConfig()
     cfg = cfg or EvalConfig()
     paper = dataclasses.replace(base, **PAPER_CONSTANTS)
     start = {k: getattr(paper, k) for k in CALIBRATED_KEYS}
-    s = observed_s(detector, val_frames, paper)
+    s, shares = observed_senders(detector, val_frames, paper)
     grid = candidates or candidate_grid(s, start)
     search = coordinate_search(ap_objective(detector, val_frames, base, cfg), start, grid, rounds,
-                               valid_constants, progress)
+                               lambda p: valid_constants(p) and decision.holds(decision.measure(p, s, shares)),
+                               progress)
     calibrated = dataclasses.replace(base, **search.best)
+    decided = {name: {**decision.measure(params, s, shares)} for name, params in
+               (("paper", start), ("calibrated", search.best))}
+    for block in decided.values():
+        block["holds"] = decision.holds(block)
     test = {}
     if test_frames:
         records = records_for(detector, test_frames, {"paper": ("coff", paper), "calibrated": ("coff", calibrated),
@@ -237,7 +278,8 @@ def calibrate(detector, val_frames: Sequence[CachedFrame], test_frames: Sequence
     if len(s):
         s_stats.update({f"p{q}": float(v) for q, v in zip(S_QUANTILES, np.percentile(s, S_QUANTILES))})
     validate = {"paper": search.history[0][1], "calibrated": search.score}
-    return CalibrationResult(calibrated, search, validate, test, s_stats)
+    decided["asked"] = dataclasses.asdict(decision)
+    return CalibrationResult(calibrated, search, validate, test, s_stats, decided)
 
 
 def write_calibration(result: CalibrationResult, path: str | Path) -> Path:
@@ -267,7 +309,7 @@ def run_calibration(data: Path, weights: str = "default", out: Path = Path("cali
                     test_split: str | None = "test", base: FusionConfig | None = None, cfg: EvalConfig | None = None,
                     rounds: int = 2, max_frames: int | None = None, device: str = "auto",
                     progress: bool = True, format: str = "auto",
-                    ego: int | None = None) -> tuple[CalibrationResult, Path]:
+                    ego: int | None = None, decision: Decision = Decision()) -> tuple[CalibrationResult, Path]:
     """``coff calibrate``: cache both splits' maps, search on validation, compare on test, write YAML.
 
     ``format`` / ``ego`` open the splits as :func:`coff.data.datasets.open_dataset` does."""
@@ -291,5 +333,5 @@ def run_calibration(data: Path, weights: str = "default", out: Path = Path("cali
     if not val:
         raise FileNotFoundError(f"no frames in {Path(data) / val_split}")
     test = cached(test_split) if test_split else []
-    result = calibrate(detector, val, test, base, cfg, rounds, progress=progress)
+    result = calibrate(detector, val, test, base, cfg, rounds, progress=progress, decision=decision)
     return result, write_calibration(result, out)

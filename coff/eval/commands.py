@@ -42,6 +42,11 @@ def _add_calibrate(subparsers) -> None:
                                                          "('none' to skip)")
     p.add_argument("--fusion-config", type=Path, help="start from this FusionConfig (s_mode etc.)")
     p.add_argument("--rounds", type=int, default=2, help="coordinate-search passes")
+    p.add_argument("--max-branch-share", type=float, default=0.8,
+                   help="X must decide: no branch of X may hold more than this share of the validation senders "
+                        "(1: no limit)")
+    p.add_argument("--min-x-spread", type=float, default=0.2,
+                   help="X must decide: its p90 - p10 over the validation senders must be at least this (0: no limit)")
     p.add_argument("--max-frames", type=int, help="use at most this many frames per split")
     p.add_argument("--min-points", type=int, default=1)
     p.add_argument("--device", default="auto")
@@ -248,19 +253,27 @@ def cmd_eval(args) -> int:
 def cmd_calibrate(args) -> int:
     import dataclasses
 
-    from coff.eval.calibrate import run_calibration
+    from coff.eval.calibrate import Decision, run_calibration
     from coff.fusion.pipeline import trained_alignment
 
     if args.out.exists() and not args.overwrite:
         raise ValueError(f"--out {args.out} exists; pass --overwrite to replace it, or choose another --out")
+    if not (0 < args.max_branch_share <= 1 and args.min_x_spread >= 0):
+        raise ValueError(f"--max-branch-share must be in (0, 1] and --min-x-spread >= 0, got "
+                         f"{args.max_branch_share} and {args.min_x_spread}")
     fusion_cfg, cfg = _configs(args)
     fusion_cfg = dataclasses.replace(fusion_cfg, align=args.align or trained_alignment(args.weights))
     test_split = None if args.test_split == "none" else args.test_split
     result, path = run_calibration(args.data, args.weights, args.out, args.val_split, test_split, fusion_cfg, cfg,
-                                   args.rounds, args.max_frames, args.device, format=args.format, ego=args.ego)
+                                   args.rounds, args.max_frames, args.device, format=args.format, ego=args.ego,
+                                   decision=Decision(args.max_branch_share, args.min_x_spread))
     d = result.to_dict()
     print(f"validation AP: paper constants {d['validate_ap']['paper']:.4f} -> calibrated {d['validate_ap']['calibrated']:.4f}")
     print("calibrated: " + ", ".join(f"{k}={v:g}" for k, v in d["calibrated"].items()))
+    for name in ("paper", "calibrated"):
+        block = d["decision"][name]
+        print(f"X on the validation senders, {name}: branches " + " / ".join(f"{100 * b:.0f}" for b in block["branches"])
+              + f" %, spread {block['x_spread']:.2f}" + ("" if block["holds"] else " (X does not decide)"))
     for name, block in d["test"].items():
         print(f"test {name:>10}: AP {_fmt(block['all']['ap'])}  recall near {_fmt(block['near']['recall'])}"
               f"  far {_fmt(block['far']['recall'])}")

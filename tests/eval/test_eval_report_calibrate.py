@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from coff.eval.calibrate import (CalibrationResult, SearchResult, candidate_grid,
+from coff.eval.calibrate import (CalibrationResult, Decision, SearchResult, candidate_grid,
                                  coordinate_search, valid_constants, write_calibration)
 from coff.fusion.config import PAPER_CONSTANTS, FusionConfig
 
@@ -59,6 +59,27 @@ def test_nan_scores_never_win():
         return math.nan if p["c1"] == 2.0 else -abs(p["c1"] - 2.0)
     result = coordinate_search(objective, START, {"c1": (2.0, 1.5)})
     assert result.best["c1"] == 1.5
+
+
+def test_decision_measures_branches_and_spread_by_hand():
+    s, shares = np.array([0.1] * 5 + [0.5] * 5), np.full(10, 0.5)
+    rule = {**START, "t1": 0.3, "t2": 0.3, "c1": 1.2, "x_max": 1.5}
+    measured = Decision().measure(rule, s, shares)
+    assert measured["branches"] == [0.5, 0.0, 0.5]
+    # X = 0.1 / 0.5 + 1.2 = 1.4 for half the senders, x_max = 1.5 for the rest: p10 1.4, p90 1.5
+    assert math.isclose(measured["x_p10"], 1.4) and math.isclose(measured["x_p90"], 1.5)
+    assert not Decision(min_x_spread=0.2).holds(measured) and Decision(min_x_spread=0.05).holds(measured)
+    wide = Decision().measure({**rule, "x_max": 1.8}, s, shares)
+    assert math.isclose(wide["x_spread"], 0.4) and Decision().holds(wide)
+    everyone_high = Decision().measure({**rule, "t1": 0.05, "t2": 0.05}, s, shares)  # every S >= t2: X constant
+    assert everyone_high["branches"] == [0.0, 0.0, 1.0] and not Decision().holds(everyone_high)
+    assert Decision(max_branch_share=1.0, min_x_spread=0.0).holds(everyone_high)  # the limits off
+
+
+def test_a_start_the_rule_rejects_loses_to_any_valid_candidate():
+    objective = lambda p: 1.0 - abs(p["c1"] - 1.2)  # the start (c1 1.2) scores best of all
+    result = coordinate_search(objective, START, {"c1": (0.8, 1.0)}, is_valid=lambda p: p["c1"] != 1.2)
+    assert result.best["c1"] == 1.0 and result.history[0] == (START, 1.0)  # recorded, then replaced
 
 
 def test_threshold_candidates_follow_the_observed_s():
