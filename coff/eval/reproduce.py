@@ -1,4 +1,4 @@
-"""``coff reproduce``: both protocols on the large test set, with intervals and the issue's targets.
+"""``coff reproduce``: every protocol (broadcast, per-method, paper) on the large test set, with intervals and the issue's targets.
 
 Writes ``OUT/reproduce.md`` (tables) and ``OUT/targets.json`` (each target with its measured value);
 each protocol's full report is in ``OUT/<protocol>/``.
