@@ -90,7 +90,7 @@ def coordinate_search(objective: Callable[[dict], float], start: dict[str, float
         if not changed:
             break
     bar.close()
-    return SearchResult(best, best_score, history)
+    return SearchResult(best, score_of(best), history)  # the real score, also of a start nothing replaced
 
 
 def valid_constants(params: dict) -> bool:

@@ -25,14 +25,14 @@ class FusionConfig:
     # the overlap of ||F1 - F2|| / (||F1|| + ||F2||) in [0, 1]; "mean_l2" = the paper's text (mean over
     # overlap cells of the L2 distance between the two feature vectors, one S); "per_channel" = the
     # paper's equation (||F1_c - F2_c||_2 / A_o for each channel c, one S and one X per channel).
-    # The defaults are `coff calibrate`'s choice on the simulator's validation frames with the relative
-    # S (docs/training/calib_coff_relative.yaml): under the paper's constants (PAPER_CONSTANTS, tuned
-    # on another network's feature scale) X is one value for nearly every sender (docs/fusion.md).
+    # The defaults are `coff calibrate`'s choice on the simulator's 108 validation frames with the relative
+    # S and X required to decide (docs/training/calib_coff_relative.yaml): under the paper's constants
+    # (PAPER_CONSTANTS, tuned on another network's feature scale) X is one value for nearly every sender.
     s_mode: str = "relative"
-    t1: float = 0.346  # S threshold between the first and second branch of X
-    t2: float = 0.346  # S threshold above which X is constant (t1 = t2: the middle branch is empty)
+    t1: float = 0.15  # S threshold between the first and second branch of X
+    t2: float = 0.4851  # S threshold above which X is constant
     c1: float = 1.2  # X = S / (A_o/A) + c1 when S < t1
-    c2: float = 1.5  # X = S / (A_o/A) + c2 when t1 <= S < t2
+    c2: float = 1.2  # X = S / (A_o/A) + c2 when t1 <= S < t2
     x_max: float = 1.5  # X when S >= t2
     y: float = 2.5  # Y, multiplies the whole fused map (coff_noenh uses 1)
     # Where X is measured (docs/fusion.md, "Extension, not the paper's CoFF: X per cell"): "sender" =

@@ -1,10 +1,10 @@
 # coff calibrate: FusionConfig for `coff eval --fusion-config` (only `fusion:` is read)
 fusion:
   s_mode: relative
-  t1: 0.346
-  t2: 0.346
+  t1: 0.15
+  t2: 0.4851
   c1: 1.2
-  c2: 1.5
+  c2: 1.2
   x_max: 1.5
   y: 2.5
   x_scope: sender
@@ -17,10 +17,10 @@ fusion:
   max_boxes: 100
 calibration:
   calibrated:
-    t1: 0.346
-    t2: 0.346
+    t1: 0.15
+    t2: 0.4851
     c1: 1.2
-    c2: 1.5
+    c2: 1.2
     x_max: 1.5
     y: 2.5
   paper:
@@ -32,8 +32,8 @@ calibration:
     y: 2.0
   s_mode: relative
   validate_ap:
-    paper: 0.5729318676112083
-    calibrated: 0.5766546399896376
+    paper: 0.5668696040571297
+    calibrated: 0.5707115555464068
   test:
     ego:
       near:
@@ -103,31 +103,53 @@ calibration:
         gt: 5704
     calibrated:
       near:
-        precision: 0.9948805460750854
-        recall: 0.603950103950104
-        ap: 0.8871209134230895
-        tp: 583
-        fp: 3
+        precision: 0.993103448275862
+        recall: 0.5977130977130977
+        ap: 0.8863410641471808
+        tp: 576
+        fp: 4
         gt: 962
       far:
-        precision: 0.9836488812392427
-        recall: 0.24145929987347112
-        ap: 0.5104552353706252
-        tp: 1143
-        fp: 19
+        precision: 0.9807692307692307
+        recall: 0.247574862927035
+        ap: 0.509774732858544
+        tp: 1173
+        fp: 23
         gt: 4742
       all:
-        precision: 0.9874141876430206
-        recall: 0.3025946704067321
-        ap: 0.5760677190224994
-        tp: 1726
-        fp: 22
+        precision: 0.9847972972972973
+        recall: 0.30662692847124823
+        ap: 0.5753887152754367
+        tp: 1749
+        fp: 27
         gt: 5704
   s_observed:
-    n: 70
-    p10: 0.2630127102136612
-    p25: 0.34600306302309036
-    p50: 0.44432732462882996
-    p75: 0.5878694951534271
-    p90: 0.725604647397995
-  candidates_tried: 52
+    n: 211
+    p10: 0.27144476771354675
+    p25: 0.35159099102020264
+    p50: 0.48505279421806335
+    p75: 0.588773787021637
+    p90: 0.68434077501297
+  decision:
+    paper:
+      branches:
+      - 0.0
+      - 0.14691943127962084
+      - 0.8530805687203792
+      x_p10: 1.8
+      x_p90: 1.8004354434470606
+      x_spread: 0.00043544344706059057
+      holds: false
+    calibrated:
+      branches:
+      - 0.0
+      - 0.5023696682464455
+      - 0.4976303317535545
+      x_p10: 1.5
+      x_p90: 2.2371949523687364
+      x_spread: 0.7371949523687364
+      holds: true
+    asked:
+      max_branch_share: 0.7
+      min_x_spread: 0.2
+  candidates_tried: 43

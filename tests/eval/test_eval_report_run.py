@@ -219,7 +219,7 @@ def test_plot_helpers_write_pngs(tmp_path):
 
 
 def test_calibration_on_cached_maps(detector, tmp_path):
-    from coff.eval.calibrate import cache_frames, calibrate, write_calibration
+    from coff.eval.calibrate import Decision, cache_frames, calibrate, write_calibration
 
     frames = [synthetic_frame("intersection_0_000", "000068", 1), synthetic_frame("parking_0_000", "000070", 4)]
     cfg, fusion_cfg = EvalConfig(), FusionConfig()
@@ -228,8 +228,13 @@ def test_calibration_on_cached_maps(detector, tmp_path):
     for frame, c in zip(frames, cached):
         expected = encode_frame(detector, frame, selected_senders(frame, fusion_cfg), fusion_cfg).own_maps()
         assert torch.equal(c.maps(), expected)
-    result = calibrate(detector, cached, cached, fusion_cfg, cfg, rounds=1,
-                       candidates={"y": (1.0, 3.0), "c1": (0.8,)}, progress=False)
+    grid = {"y": (1.0, 3.0), "c1": (0.8,)}
+    # these candidates leave t1 / t2 at the paper's, where X cannot decide on two senders: nothing is chosen
+    strict = calibrate(detector, cached, cached, fusion_cfg, cfg, rounds=1, candidates=grid, progress=False)
+    assert not strict.decision["calibrated"]["holds"] and strict.search.best == strict.search.history[0][0]
+    assert strict.validate["calibrated"] == strict.validate["paper"]
+    result = calibrate(detector, cached, cached, fusion_cfg, cfg, rounds=1, candidates=grid, progress=False,
+                       decision=Decision(max_branch_share=1.0, min_x_spread=0.0))
     assert len(result.search.history) == 4  # start + 3 candidates
     assert result.validate["calibrated"] == max(score for _, score in result.search.history)
     assert result.validate["calibrated"] >= result.validate["paper"]
