@@ -139,7 +139,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                         "a vehicle runs (the wire codec, 3,500 steps each), fed the V2V nodes' message unless "
                         "--message says otherwise")
     p.add_argument("--weights-dir", type=Path,
-                   help="per-method: folder holding <method>/ run folders or <method>.safetensors (default: shipped)")
+                   help="per-method / broadcast: folder holding <name>/ run folders or <name>.safetensors, named as "
+                        "the protocol's weights (default: shipped)")
     p.add_argument("--weights", default="fcooper", help="paper protocol: the one extractor (shipped name or checkpoint)")
     p.add_argument("--trained-weights", default="coff",
                    help="paper protocol: CoFF-trained weights for the coff_trained column ('none' to skip)")
