@@ -43,7 +43,7 @@ import torch
 
 from coff.data.opv2v import OPV2VDataset
 from coff.eval.records import KINDS, scenario_kind
-from coff.fusion.coff import cell_similarity, enhancement_x, similarity
+from coff.fusion.coff import branch_shares, cell_similarity, enhancement_x, similarity
 from coff.fusion.config import ALIGNMENTS, S_MODES, FusionConfig
 from coff.fusion.pipeline import (points_tensors, receiver_grid_views, select_senders, sender_clouds,
                                   sender_transforms, trained_alignment)
@@ -168,8 +168,7 @@ def s_digits(mode: str) -> int:
 def branches(s: np.ndarray, cfg: FusionConfig) -> list[str]:
     if len(s) == 0:
         return ["—"] * 3
-    return [f"{100 * np.mean(s < cfg.t1):.0f}", f"{100 * np.mean((s >= cfg.t1) & (s < cfg.t2)):.0f}",
-            f"{100 * np.mean(s >= cfg.t2):.0f}"]
+    return [f"{100 * share:.0f}" for share in branch_shares(s, cfg)]
 
 
 def table(header: list[str], rows: list[list]) -> str:

@@ -27,7 +27,7 @@ from coff.eval.ground_truth import counted_gt
 from coff.eval.received import selected_senders
 from coff.eval.records import EvalConfig, FrameRecord, evaluate_records, scenario_kind
 from coff.fusion.config import PAPER_CONSTANTS, FusionConfig
-from coff.fusion.coff import enhancement_x
+from coff.fusion.coff import branch_shares, enhancement_x
 from coff.fusion.pipeline import fuse_maps
 
 CALIBRATED_KEYS = tuple(PAPER_CONSTANTS)
@@ -221,10 +221,9 @@ class Decision:
             return {"branches": [0.0, 0.0, 0.0], "x_p10": None, "x_p90": None, "x_spread": 0.0}
         cfg = FusionConfig(**{k: params[k] for k in CALIBRATED_KEYS})
         x = enhancement_x(torch.as_tensor(s), torch.as_tensor(shares), cfg).numpy()
-        low, high = s < cfg.t1, s >= cfg.t2
         p10, p90 = np.percentile(x, [10, 90])
-        return {"branches": [float(low.mean()), float((~low & ~high).mean()), float(high.mean())],
-                "x_p10": float(p10), "x_p90": float(p90), "x_spread": float(p90 - p10)}
+        return {"branches": list(branch_shares(s, cfg)), "x_p10": float(p10), "x_p90": float(p90),
+                "x_spread": float(p90 - p10)}
 
     def holds(self, measured: dict) -> bool:
         return max(measured["branches"]) <= self.max_branch_share and measured["x_spread"] >= self.min_x_spread
@@ -265,7 +264,7 @@ def calibrate(detector, val_frames: Sequence[CachedFrame], test_frames: Sequence
                                lambda p: valid_constants(p) and decision.holds(decision.measure(p, s, shares)),
                                progress)
     calibrated = dataclasses.replace(base, **search.best)
-    decided = {name: {**decision.measure(params, s, shares)} for name, params in
+    decided = {name: decision.measure(params, s, shares) for name, params in
                (("paper", start), ("calibrated", search.best))}
     for block in decided.values():
         block["holds"] = decision.holds(block)

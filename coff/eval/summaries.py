@@ -19,6 +19,7 @@ from coff.eval.heading import ap_by_relative_heading
 from coff.eval.ranges import range_summaries
 from coff.eval.records import (BINS, KINDS, SCENARIOS, EvalConfig, ExperimentRun, FrameRecord, by_scenario,
                                evaluate_records, finite, metric_frames)
+from coff.fusion.coff import branch_shares
 from coff.fusion.config import PAPER_CONSTANTS, FusionConfig
 from coff.fusion.pipeline import MAP_METHODS
 from coff.geometry.iou import bev_iou
@@ -243,14 +244,12 @@ def s_distribution(records: Sequence[FrameRecord], run: ExperimentRun, fusion_cf
         s = s_values(records, variant.name, "s")
         if len(s) == 0:
             continue
-        t1, t2 = variant.fusion.t1, variant.fusion.t2
+        low, middle, high = branch_shares(s, variant.fusion)
         out[variant.fusion.s_mode] = {
             "variant": variant.name, "S": percentiles(s),
             "X": percentiles(s_values(records, variant.name, "x")),
             "overlap_fraction": percentiles(s_values(records, variant.name, "overlap_fraction")),
-            "branch_share": {"S<t1": finite(np.mean(s < t1)),
-                             "t1<=S<t2": finite(np.mean((s >= t1) & (s < t2))),
-                             "S>=t2": finite(np.mean(s >= t2))},
-            "t1": t1, "t2": t2,
+            "branch_share": {"S<t1": finite(low), "t1<=S<t2": finite(middle), "S>=t2": finite(high)},
+            "t1": variant.fusion.t1, "t2": variant.fusion.t2,
         }
     return out

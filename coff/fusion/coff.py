@@ -68,6 +68,13 @@ def enhancement_x(s: Tensor, overlap_fraction: float | Tensor, cfg: FusionConfig
                        torch.where(s < cfg.t2, ratio_term + cfg.c2, torch.full_like(s, cfg.x_max)))
 
 
+def branch_shares(s, cfg: FusionConfig) -> tuple[float, float, float]:
+    """Shares of the S values (a non-empty array) in X's three branches: S < t1, t1 <= S < t2, S >= t2."""
+    s = np.asarray(s, dtype=float)
+    low, high = s < cfg.t1, s >= cfg.t2
+    return float(low.mean()), float((~low & ~high).mean()), float(high.mean())
+
+
 def box_sum(values: Tensor, window: int) -> Tensor:
     """(K, H, W) -> (K, H, W) float64: the sum over the ``window`` x ``window`` cells centred on each cell.
 
