@@ -5,8 +5,9 @@
 #    CODEC=rot <method>_c32rot, fine-tuned with coff/configs/codec_rot.yaml (senders' frames turned);
 #  - ego and early send no map, so they get the same stage without the codec
 #    (coff/configs/codec_stage.yaml) and become <method>_3500: equal budgets (issue #19).
+# PRECISION=bf16 trains under bfloat16 autocast (train.precision; docs/training.md).
 # Resumable: rerun with the same arguments to continue.
-# usage: [METHODS="..."] [CODEC=rot] scripts/train_codec.sh DATA RUNS_DIR STEPS
+# usage: [METHODS="..."] [CODEC=rot] [PRECISION=bf16] scripts/train_codec.sh DATA RUNS_DIR STEPS
 set -euo pipefail
 DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}
 COFF=${COFF:-coff}
@@ -15,7 +16,7 @@ run() {  # FUSION NAME CONFIG
   local again=()
   [ -f "$RUNS/$2/state.pt" ] && again=(--resume)
   $COFF train --data "$DATA" --fusion "$1" --config "$3" --init "$1" --out "$RUNS/$2" \
-    --steps "$STEPS" --threads 1 "${again[@]}"
+    --steps "$STEPS" --threads 1 ${PRECISION:+--precision "$PRECISION"} "${again[@]}"
 }
 for method in ${METHODS:-fcooper coff}; do
   case $method in

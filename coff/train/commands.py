@@ -8,7 +8,7 @@ from pathlib import Path
 import yaml
 
 from coff.data.datasets import add_dataset_arguments, dataset_from_args
-from coff.model.config import DEFAULT_CONFIG_PATH
+from coff.model.config import DEFAULT_CONFIG_PATH, TRAIN_PRECISIONS
 
 
 def add_commands(subparsers) -> None:
@@ -42,6 +42,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("--batch-size", type=int, help="override train.batch_size")
     p.add_argument("--device", help="cpu / cuda (default: cuda if available)")
     p.add_argument("--threads", type=int, help="torch CPU threads (1 is faster on an oversubscribed CPU)")
+    p.add_argument("--precision", choices=TRAIN_PRECISIONS,
+                   help="override train.precision: bf16 runs the forward pass under bfloat16 autocast (faster on "
+                        "a CPU with AVX512-BF16 or AMX, and on CUDA; docs/training.md)")
     p.add_argument("--frame-cache", type=Path,
                    help="folder where frames, once read, are kept as pickles for later epochs and runs (shared "
                         "by runs side by side; never inside --data; delete it to free the space)")
@@ -78,7 +81,8 @@ def run_train(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     model_cfg, train_cfg = load_config(args.config)
     overrides = {k: v for k, v in {"epochs": args.epochs, "steps": args.steps,
-                                   "batch_size": args.batch_size}.items() if v is not None}
+                                   "batch_size": args.batch_size, "precision": args.precision}.items()
+                 if v is not None}
     if args.epochs is not None:
         overrides["steps"] = None
     train_cfg = dataclasses.replace(train_cfg, **overrides)

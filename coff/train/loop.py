@@ -34,6 +34,7 @@ from coff.data.types import CoopFrame
 from coff.fusion.pipeline import TRAINABLE_METHODS, fuse_frame
 from coff.model.config import ModelConfig, TrainConfig
 from coff.model.detector import CooperativeDetector
+from coff.model.head import HeadOutput
 from coff.model.device import resolve_device
 from coff.train import checkpoint as ckpt
 from coff.data.cache import cached
@@ -49,17 +50,26 @@ def fused_map(detector: CooperativeDetector, frame: CoopFrame, fusion: str, fusi
 
 
 class FrameLoss(nn.Module):
-    """Frames -> loss dict; a module so that DDP wraps the whole step (encode, fuse, head)."""
+    """Frames -> loss dict; a module so that DDP wraps the whole step (encode, fuse, head).
 
-    def __init__(self, detector: CooperativeDetector, fusion: str, fusion_cfg, min_points: int = 1):
+    ``precision="bf16"`` runs encode, fusion and head under bfloat16 autocast; the head maps are cast
+    back to fp32 before the loss, whose focal and smooth-L1 sums lose too much in 8 mantissa bits.
+    """
+
+    def __init__(self, detector: CooperativeDetector, fusion: str, fusion_cfg, min_points: int = 1,
+                 precision: str = "fp32"):
         super().__init__()
         self.detector, self.fusion, self.fusion_cfg, self.min_points = detector, fusion, fusion_cfg, min_points
+        self.bf16 = precision == "bf16"
 
     def forward(self, frames: list[CoopFrame]) -> dict[str, Tensor]:
-        maps = torch.stack([fused_map(self.detector, f, self.fusion, self.fusion_cfg) for f in frames])  # (B, C, H, W)
+        with torch.autocast(self.detector.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            maps = torch.stack([fused_map(self.detector, f, self.fusion, self.fusion_cfg) for f in frames])
+            out = self.detector.head(maps)  # (B, C, H, W) maps in, raw head maps out
+        out = HeadOutput(out.cls.float(), out.reg.float(), out.dir.float())
         gt = [torch.from_numpy(training_boxes(f, self.detector.cfg.grid, self.fusion, self.min_points))
               for f in frames]
-        return self.detector.loss(self.detector.head(maps), gt)
+        return self.detector.loss(out, gt)
 
 
 @dataclass
@@ -79,6 +89,14 @@ def seed_everything(seed: int) -> None:
 
 def default_device() -> torch.device:
     return torch.device(resolve_device("auto"))
+
+
+def _cpu_has_bf16() -> bool:
+    """Whether oneDNN runs bfloat16 natively on this CPU (torch has no public flag for it)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def make_scheduler(optimizer, cfg: TrainConfig, total_steps: int):
@@ -172,6 +190,9 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
     if device.type == "cuda":
         device = torch.device("cuda", info.local_rank)
 
+    if train_cfg.precision == "bf16" and device.type == "cpu" and not _cpu_has_bf16():
+        log.warning("train.precision bf16: this CPU has no AVX512-BF16 or AMX, so bfloat16 is emulated and "
+                    "slower than fp32; use precision fp32 here")
     seed_everything(train_cfg.seed)
     detector = CooperativeDetector(model_cfg).to(device)
     fresh_codec = detector.codec is not None and not resume
@@ -180,7 +201,7 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
     if fresh_codec:
         fit_codec(detector, train_frames, train_cfg.codec_pca_frames)
     frozen = freeze(detector, train_cfg.freeze)
-    objective = FrameLoss(detector, fusion, fusion_cfg, train_cfg.min_points)
+    objective = FrameLoss(detector, fusion, fusion_cfg, train_cfg.min_points, train_cfg.precision)
     step_module: nn.Module = objective
     if info.enabled:
         step_module = nn.parallel.DistributedDataParallel(
