@@ -10,7 +10,9 @@ warped: `align: features`), RPN + head, loss, backward, AdamW.  The model is cof
 * **before** (the loop as it was): every step reads its frames from the dataset (YAML + PCD), one
   process with 2 torch threads;
 * **cached, 1 thread**: frames come from the frame cache (coff.data.cache), one process, 1 thread;
-* **cached, 2 runs x 1 thread side by side**: two such processes at once (two runs of a study).
+* **cached, 2 runs x 1 thread side by side**: two such processes at once (two runs of a study);
+* the same two with ``train.precision: bf16`` (the forward pass under bfloat16 autocast, loss and
+  weights in fp32), which needs a CPU with AVX512-BF16 or AMX to be faster.
 
 It prints the ms per sample of each (for side by side: wall time / samples of both runs), the ratio to
 before, and the step's FLOPs as a share of this machine's fp32 matmul peak at the same threads.
@@ -27,7 +29,7 @@ import torch
 from torch.utils.data import Subset
 
 
-def build(data: str, split: str, frames: int, cache: bool):
+def build(data: str, split: str, frames: int, cache: bool, precision: str = "fp32"):
     from coff.data.cache import cached
     from coff.data.opv2v import OPV2VDataset
     from coff.fusion.config import FusionConfig
@@ -42,7 +44,7 @@ def build(data: str, split: str, frames: int, cache: bool):
     source = cached(subset, max_gb=4.0) if cache else subset
     torch.manual_seed(0)
     detector = CooperativeDetector(model_cfg)
-    objective = FrameLoss(detector, "fcooper", FusionConfig(align="features"))
+    objective = FrameLoss(detector, "fcooper", FusionConfig(align="features"), precision=precision)
     dataset = TrainFrames(source, 0, True, Realism.of(train_cfg))
     dataset.object_bank()
     optimizer = torch.optim.AdamW(detector.parameters(), lr=1e-4)
@@ -61,7 +63,7 @@ def one_step(dataset, objective, optimizer, k: int) -> None:
 def worker(args) -> dict:
     """Time ``args.steps`` steps after warming the cache (every frame read once) and one step."""
     torch.set_num_threads(args.threads)
-    dataset, objective, optimizer = build(args.data, args.split, args.frames, args.cache)
+    dataset, objective, optimizer = build(args.data, args.split, args.frames, args.cache, args.precision)
     if args.cache:
         for i in range(len(dataset)):
             dataset.frames[i]
@@ -97,9 +99,10 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def spawn(args, threads: int, cache: bool, copies: int) -> tuple[list[dict], float]:
+def spawn(args, threads: int, cache: bool, copies: int, precision: str = "fp32") -> tuple[list[dict], float]:
     cmd = [sys.executable, __file__, "--worker", "--data", args.data, "--split", args.split, "--frames",
-           str(args.frames), "--steps", str(args.steps), "--threads", str(threads)] + (["--cache"] if cache else [])
+           str(args.frames), "--steps", str(args.steps), "--threads", str(threads), "--precision", precision]
+    cmd += ["--cache"] if cache else []
     start = time.perf_counter()
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True) for _ in range(copies)]
     results = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
@@ -114,6 +117,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cache", action="store_true")
+    parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -122,15 +126,20 @@ def main() -> None:
     before, _ = spawn(args, threads=2, cache=False, copies=1)
     alone, _ = spawn(args, threads=1, cache=True, copies=1)
     pair, _ = spawn(args, threads=1, cache=True, copies=2)
+    alone_bf16, _ = spawn(args, threads=1, cache=True, copies=1, precision="bf16")
+    pair_bf16, _ = spawn(args, threads=1, cache=True, copies=2, precision="bf16")
     flops = step_flops(args)
     peak1, peak2 = matmul_peak(1), matmul_peak(2)
     rows = [("before: read every step, 1 run x 2 threads", before[0]["ms_per_step"], 1, peak2),
             ("cached, 1 run x 1 thread", alone[0]["ms_per_step"], 1, peak1),
             # side by side, per sample of the machine: both runs' samples over the slower run's time
-            ("cached, 2 runs x 1 thread side by side", max(r["ms_per_step"] for r in pair), 2, peak2)]
+            ("cached, 2 runs x 1 thread side by side", max(r["ms_per_step"] for r in pair), 2, peak2),
+            ("cached, bf16, 1 run x 1 thread", alone_bf16[0]["ms_per_step"], 1, peak1),
+            ("cached, bf16, 2 runs x 1 thread side by side", max(r["ms_per_step"] for r in pair_bf16), 2, peak2)]
     base = rows[0][1] / 2
     print(f"step: batch 2 frames, F-Cooper, align features, extractor split; {flops / 1e9:.1f} GFLOP per step; "
           f"fp32 matmul peak {peak1:.0f} GFLOP/s (1 thread), {peak2:.0f} GFLOP/s (2 threads)")
+    # the bf16 rows' share is still of the fp32 peak: what the same FLOPs would take in fp32
     print("| way of running | ms per step | ms per sample (machine) | vs before | share of fp32 matmul peak |")
     print("|---|---|---|---|---|")
     for name, ms_step, runs, peak in rows:

@@ -81,6 +81,7 @@ def _add_robustness(subparsers) -> None:
     p.add_argument("--frames", type=int, default=5, help="frames per simulated scene (the first 3 are history)")
     p.add_argument("--no-mixed-sensors", action="store_true", help="skip the VLP-16 / HDL-64 mixes (4 more sets)")
     p.add_argument("--seed", type=int, default=0, help="seed of every perturbation")
+    _add_pose_correction(p)
     add_dataset_arguments(p)
     _common(p)
     p.set_defaults(func=cmd_robustness)
@@ -105,6 +106,12 @@ def _pair(text: str) -> tuple[float, float]:
     return xy, yaw
 
 
+def _add_pose_correction(p) -> None:
+    p.add_argument("--pose-correction", choices=("on", "off"), default="on",
+                   help="with the defence on: the agreement gate refits a sender's pose on the cars both see "
+                        "when they sit off by more than detection noise (default on; docs/robustness.md)")
+
+
 def add_channel_arguments(p: argparse.ArgumentParser) -> None:
     """What happens between the senders and the receiver (coff.channel.perturb) and the receiver's defence."""
     g = p.add_argument_group("channel", "perturbations of what the receiver gets (never the ground truth), seeded")
@@ -119,6 +126,7 @@ def add_channel_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--pgd-eps", type=float, default=0.5, help="PGD bound, in the feature map's units")
     g.add_argument("--defence", choices=("on", "off"), default="on",
                    help="the receiver refutes boxes its own LiDAR sees through (default on)")
+    _add_pose_correction(g)
     g.add_argument("--seed", type=int, default=0, help="seed of every perturbation")
 
 
@@ -129,7 +137,7 @@ def channel_from_args(args):
 
     perturbation = Perturbation(pose_noise=args.pose_noise, pose_bias=args.pose_bias, delay_ms=args.delay_ms,
                                 drop=args.drop, attack=args.attack, pgd_eps=args.pgd_eps, seed=args.seed)
-    return perturbation, DefenceConfig(enabled=args.defence == "on")
+    return perturbation, DefenceConfig(enabled=args.defence == "on", correct_pose=args.pose_correction == "on")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -321,6 +329,7 @@ def cmd_robustness(args) -> int:
     from coff.eval.protocols import load_weight_set
     from coff.model.device import resolve_device
     from coff.eval.robustness import mixed_sensor_rows, run_sweeps, write_robustness_report
+    from coff.fusion.defence import DefenceConfig
 
     start = time.perf_counter()
     if args.frames < 4:
@@ -338,7 +347,7 @@ def cmd_robustness(args) -> int:
                                                         (("out", args.out), ("seed", args.seed)))}
     dataset = open_dataset(data, args.split, format=args.format, ego=args.ego)
     results = run_sweeps(dataset, weight_set, args.out, cfg, fusion_cfg, context, seed=args.seed,
-                         max_frames=args.max_frames)
+                         defence=DefenceConfig(correct_pose=args.pose_correction == "on"), max_frames=args.max_frames)
     if args.data is None and not args.no_mixed_sensors:
         results["sweeps"]["mixed_sensors"] = mixed_sensor_rows(args.out / "mixed", args.sim_seed, args.scenarios_per_row,
                                                                args.frames, weight_set, cfg, fusion_cfg, context)

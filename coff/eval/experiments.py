@@ -143,8 +143,8 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
                         cfg.message)
     guard = FrameDefence.for_frame(defence, senders)
     if guard is not None:
-        kept = guard.gate(late, senders, cfg.cache_score_threshold)
-        if len(kept) < len(senders):  # every method fuses only the senders that agree
+        frame, kept = guard.gate(late, frame, senders, cfg.cache_score_threshold)
+        if len(kept) < len(senders) or guard.corrected:  # every method fuses the senders that agree, as corrected
             senders = kept
             late = encode_frame(weights.detectors[late_key], frame, senders, weights.fusion_for(late_key, fusion_cfg),
                                 cfg.message)

@@ -3,8 +3,9 @@
 Three checks, each the rule of :mod:`coff.fusion.defence` (the V2V receiver runs the same):
 
 1. **agreement gate** (:meth:`FrameDefence.gate`), before fusion: a sender whose own boxes, moved
-   by the pose it claims, disagree with the receiver's where both see the same cars is dropped
-   for every method;
+   by the pose it claims, sit off the receiver's where both see the same cars has its pose refitted
+   on those cars (``DefenceConfig.correct_pose``); one that still disagrees is dropped for every
+   method;
 2. **map density check**, inside fusion (:mod:`coff.eval.encoding`): a sender map non-zero in
    implausibly many of its covered cells is left out; armed by :meth:`FrameDefence.prepare`;
 3. **free-space box check** (:meth:`FrameDefence.check`), after fusion: boxes the receiver's own
@@ -16,33 +17,41 @@ What the defence did to each variant goes into ``FrameRecord.defence`` as one
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Sequence
 
 from coff.data.types import CoopFrame, Detections
 from coff.eval.encoding import EncodedFrame
 from coff.eval.records import DefenceRecord, FrameRecord
-from coff.fusion.defence import DefenceConfig, filter_detections, flag_refuted, points_by_azimuth, sender_disagrees
+from coff.fusion.defence import (Agreement, DefenceConfig, filter_detections, flag_refuted, points_by_azimuth,
+                                 sender_agreement)
 from coff.fusion.warp import coverage_masks
 from coff.geometry.boxes import transform_boxes
 from coff.geometry.grid import BEVGrid
-from coff.geometry.transforms import sender_to_receiver
+from coff.geometry.transforms import invert, sender_to_receiver
 
 
-def agreeing_senders(late: EncodedFrame, senders: Sequence[int], score_threshold: float) -> list[int]:
-    """The senders whose own boxes agree with the receiver's where both see the same cars.
+def sender_agreements(late: EncodedFrame, senders: Sequence[int], score_threshold: float,
+                      correct: bool) -> list[Agreement]:
+    """How each sender's own boxes agree with the receiver's where both see the same cars.
 
     Uses the agents' own-frame detections that late fusion decodes anyway (a sender would send its
     boxes with its map: a few kB), moved by the pose each sender claims.
     """
     own = late.agents_detected(score_threshold)
-    kept = []
-    for k, agent in enumerate(senders):
-        boxes = transform_boxes(own[1 + k].boxes, late.transforms[k])
-        disagrees, _, _ = sender_disagrees(own[0].boxes, own[0].scores, boxes, own[1 + k].scores)
-        if not disagrees:
-            kept.append(agent)
-    return kept
+    return [sender_agreement(own[0].boxes, own[0].scores, transform_boxes(own[1 + k].boxes, late.transforms[k]),
+                             own[1 + k].scores, correct) for k in range(len(senders))]
+
+
+def corrected_frame(frame: CoopFrame, senders: Sequence[int], agreements: Sequence[Agreement]) -> CoopFrame:
+    """``frame`` with each corrected sender's claimed pose replaced by its refit (the truth is kept)."""
+    agents = list(frame.agents)
+    P_r = frame.receiver.pose
+    for i, agreement in zip(senders, agreements):
+        if agreement.correction is not None:  # P_s' = P_r C P_r^-1 P_s: C acts in the receiver frame
+            agents[i] = dataclasses.replace(agents[i], pose=P_r @ agreement.correction @ invert(P_r) @ agents[i].pose)
+    return dataclasses.replace(frame, agents=agents)
 
 
 class FrameDefence:
@@ -51,6 +60,7 @@ class FrameDefence:
     def __init__(self, config: DefenceConfig):
         self.config = config
         self.gated = 0  # senders the agreement gate dropped
+        self.corrected = 0  # senders whose claimed pose it refitted (and kept)
         self.setup_ms = 0.0  # the gate, then the rays and overlaps: once per frame, charged to every variant
         self.rays = None
         self.coverage: list = []
@@ -61,14 +71,18 @@ class FrameDefence:
         """The frame's defence, or None when it is off or there is no sender to check."""
         return cls(config) if config is not None and config.enabled and senders else None
 
-    def gate(self, late: EncodedFrame, senders: Sequence[int], score_threshold: float) -> list[int]:
-        """The agreement gate: the senders kept (in order)."""
+    def gate(self, late: EncodedFrame, frame: CoopFrame, senders: Sequence[int],
+             score_threshold: float) -> tuple[CoopFrame, list[int]]:
+        """The agreement gate: the frame with the corrected poses, and the senders kept (in order)."""
         late.agents_detected(score_threshold)  # decoded for late fusion anyway: the senders' boxes
         start = time.perf_counter()
-        kept = agreeing_senders(late, senders, score_threshold)
+        agreements = sender_agreements(late, senders, score_threshold, self.config.correct_pose)
+        kept = [(i, a) for i, a in zip(senders, agreements) if not a.disagrees]
+        frame = corrected_frame(frame, [i for i, _ in kept], [a for _, a in kept])
         self.setup_ms = 1e3 * (time.perf_counter() - start)
         self.gated = len(senders) - len(kept)
-        return kept
+        self.corrected = sum(a.correction is not None for _, a in kept)
+        return frame, [i for i, _ in kept]
 
     def prepare(self, frame: CoopFrame, senders: Sequence[int], grid: BEVGrid, encodings: Sequence) -> None:
         """Once per frame: the receiver's rays and the kept senders' overlaps; arms the map density check."""
@@ -96,7 +110,8 @@ class FrameDefence:
         record.undefended[name] = detections
         record.defence[name] = DefenceRecord(removed=int(removed.sum()),
                                              flagged=min(senders, int(sum(flagged)) + dense + self.gated),
-                                             senders=senders, ms=ms + self.setup_ms, dense=dense, gated=self.gated)
+                                             senders=senders, ms=ms + self.setup_ms, dense=dense, gated=self.gated,
+                                             corrected=self.corrected)
         return kept
 
     def all_gated(self, record: FrameRecord) -> None:

@@ -101,6 +101,7 @@ class DefenceRecord:
     ms: float = 0.0  # the receiver's time: gate, rays and overlaps, box check
     dense: int = 0  # senders whose map the density check dropped
     gated: int = 0  # senders the agreement gate dropped
+    corrected: int = 0  # senders whose claimed pose the gate refitted on the cars both see (kept)
 
 
 @dataclass

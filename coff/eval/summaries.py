@@ -168,6 +168,7 @@ def channel_summary(records: Sequence[FrameRecord], main: Sequence[str], cfg: Ev
         out["methods"][m] = {
             "removed_boxes": int(sum(r.removed for r in rows)),
             "flagged_sender_share": finite(sum(r.flagged for r in rows) / senders) if senders else None,
+            "corrected_sender_share": finite(sum(r.corrected for r in rows) / senders) if senders else None,
             "ms_per_sender": finite(sum(r.ms for r in rows) / senders) if senders else None,
             "undefended": evaluate_records(plain, m, cfg)["all"],
         }

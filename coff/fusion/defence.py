@@ -54,6 +54,7 @@ import torch
 from coff.data.types import Detections
 from coff.geometry.boxes import check_boxes
 from coff.geometry.grid import BEVGrid
+from coff.geometry.transforms import fit_rigid_2d
 
 RULES = ("traverse", "carve")
 N_BINS = 1024  # azimuth bins of a RayIndex (0.35 deg each)
@@ -64,9 +65,12 @@ _ANGLE_PAD = 1e-5  # radians added on both sides of a box's wedge against roundi
 
 @dataclass(frozen=True)
 class DefenceConfig:
-    """Thresholds of the free-space plausibility check (see the module docstring)."""
+    """The receiver's defence: the free-space plausibility check's thresholds (module docstring), and
+    whether the agreement gate corrects poses."""
 
     enabled: bool = True
+    # the agreement gate refits a sender's claimed pose on the cars both see (sender_agreement)
+    correct_pose: bool = True
     min_rays: int = 3  # rays through a box that refute it ...
     min_fraction: float = 0.3  # ... and the share of the rays reaching the box that pass through it
     margin_m: float = 0.3  # a ray must hit at least this far beyond the far side; the footprint shrinks by this
@@ -82,8 +86,9 @@ class DefenceConfig:
     def __post_init__(self):
         if self.rule not in RULES:
             raise ValueError(f"DefenceConfig.rule must be one of {RULES}, got {self.rule!r}")
-        if not isinstance(self.enabled, (bool, np.bool_)):
-            raise ValueError(f"DefenceConfig.enabled must be a bool, got {self.enabled!r}")
+        for name in ("enabled", "correct_pose"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"DefenceConfig.{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("min_rays", "max_conflicts"):
             value = getattr(self, name)
             if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -372,27 +377,82 @@ AGREE_SCORE = 0.5  # boxes this confident take part in the comparison
 AGREE_PAIR_M = 2.0  # a receiver box and a sender box closer than this are the same car (parked cars stand ~2.5 m apart)
 AGREE_MIN_PAIRS = 3  # fewer shared cars: no evidence either way, the sender is kept
 AGREE_MAX_OFFSET_M = 0.6  # median distance of the shared cars above which the sender is misaligned
+# pose correction: above detection noise (~0.2 m) the claimed pose is refitted on the shared cars ...
+AGREE_CORRECT_M = 0.3
+AGREE_CORRECT_GAIN = 0.7  # ... and kept when the fit brings their median offset below this share of the claimed one
+AGREE_FIT_ROUNDS = 3  # pair, fit, pair again (ICP): a 1 m error pairs only some of the cars at first
+AGREE_ROTATE_SPREAD_M = 5.0  # shared cars closer together than this (RMS about their centre) fix no rotation
 
 
-def sender_disagrees(receiver_boxes: np.ndarray, receiver_scores: np.ndarray, sender_boxes: np.ndarray,
-                     sender_scores: np.ndarray) -> tuple[bool, int, float]:
-    """Whether a sender's own boxes (already in the receiver frame, by its claimed pose) sit where the
-    receiver's own confident boxes are: (disagrees, shared cars, their median offset in m).
+@dataclass(frozen=True)
+class Agreement:
+    """How a sender's own confident boxes, by the pose it claims, sit on the receiver's (agreement gate).
 
-    A wrong pose (localisation error), a stale or replayed map (moved cars) shift the cars both see;
-    an honest sender's shared cars agree to detection noise (~0.2 m).  Without ``AGREE_MIN_PAIRS``
-    shared cars there is no evidence and the sender is kept.
+    ``correction`` (4x4, receiver frame; None: the claimed pose stands) goes left of the claimed
+    sender -> receiver transform; ``residual_m`` is the shared cars' median offset after it.
     """
-    rx = np.asarray(receiver_boxes)[np.asarray(receiver_scores) >= AGREE_SCORE][:, :2]
-    tx = np.asarray(sender_boxes)[np.asarray(sender_scores) >= AGREE_SCORE][:, :2]
+
+    shared: int  # cars both see: receiver boxes with a sender box within AGREE_PAIR_M
+    offset_m: float  # their median offset by the claimed pose (0 without evidence)
+    correction: np.ndarray | None = None
+    residual_m: float | None = None
+
+    @property
+    def disagrees(self) -> bool:
+        """Misaligned even after any correction: a replayed map, or a pose error the cars cannot fix."""
+        left = self.offset_m if self.correction is None else self.residual_m
+        return self.shared >= AGREE_MIN_PAIRS and left > AGREE_MAX_OFFSET_M
+
+
+def sender_agreement(receiver_boxes: np.ndarray, receiver_scores: np.ndarray, sender_boxes: np.ndarray,
+                     sender_scores: np.ndarray, correct: bool = True) -> Agreement:
+    """Compare a sender's own boxes (in the receiver frame, by its claimed pose) with the receiver's.
+
+    A wrong pose (localisation error) shifts all the cars both see alike, so with ``correct`` a pose
+    off by more than detection noise is refitted on them (rigid, ground plane; the rotation only when
+    they spread far enough to fix one).  A stale or replayed map moves the cars each its own way,
+    which no rigid fit explains: its residual stays and the gate drops it.  Honest senders agree to
+    detection noise (~0.2 m) and are left as claimed.  Without ``AGREE_MIN_PAIRS`` shared cars there
+    is no evidence and the sender is kept as it is.
+    """
+    rx = np.asarray(receiver_boxes)[np.asarray(receiver_scores) >= AGREE_SCORE][:, :2].astype(np.float64)
+    tx = np.asarray(sender_boxes)[np.asarray(sender_scores) >= AGREE_SCORE][:, :2].astype(np.float64)
     if len(rx) == 0 or len(tx) == 0:
-        return False, 0, 0.0
-    nearest = np.min(np.hypot(rx[:, None, 0] - tx[None, :, 0], rx[:, None, 1] - tx[None, :, 1]), axis=1)
-    shared = nearest[nearest < AGREE_PAIR_M]
-    if len(shared) < AGREE_MIN_PAIRS:
-        return False, len(shared), 0.0
-    offset = float(np.median(shared))
-    return offset > AGREE_MAX_OFFSET_M, len(shared), offset
+        return Agreement(0, 0.0)
+    ri, ti, dist = _shared_cars(rx, tx)
+    if len(dist) < AGREE_MIN_PAIRS:
+        return Agreement(len(dist), 0.0)
+    claimed = Agreement(len(dist), float(np.median(dist)))
+    if not correct or claimed.offset_m <= AGREE_CORRECT_M:
+        return claimed
+    T = np.identity(4)
+    for _ in range(AGREE_FIT_ROUNDS):
+        T = _fit_shared(tx[ti] @ T[:2, :2].T + T[:2, 3], rx[ri]) @ T
+        ri, ti, moved = _shared_cars(rx, tx @ T[:2, :2].T + T[:2, 3])
+        if len(moved) < AGREE_MIN_PAIRS:
+            return claimed
+    residual = float(np.median(moved))
+    if residual > AGREE_CORRECT_GAIN * claimed.offset_m:
+        return claimed
+    return Agreement(len(moved), claimed.offset_m, T, residual)
+
+
+def _shared_cars(rx: np.ndarray, tx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each receiver centre's nearest sender centre, where closer than AGREE_PAIR_M: (rows, cols, m)."""
+    d = np.hypot(rx[:, None, 0] - tx[None, :, 0], rx[:, None, 1] - tx[None, :, 1])
+    nearest = np.argmin(d, axis=1)
+    dist = d[np.arange(len(rx)), nearest]
+    keep = dist < AGREE_PAIR_M
+    return np.flatnonzero(keep), nearest[keep], dist[keep]
+
+
+def _fit_shared(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The rigid ground-plane fit of the pairs; a translation alone when they are too close together."""
+    if np.sqrt(np.mean(np.sum((src - src.mean(axis=0)) ** 2, axis=1))) >= AGREE_ROTATE_SPREAD_M:
+        return fit_rigid_2d(src, dst)
+    T = np.identity(4)
+    T[:2, 3] = np.median(dst - src, axis=0)
+    return T
 
 
 # ----------------------------------------------------------------------------------- map check

@@ -77,3 +77,20 @@ def transform_points(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 def yaw_of(T: np.ndarray) -> float:
     """Heading (radians) of a transform's x axis projected onto the ground plane."""
     return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+def fit_rigid_2d(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """4x4 rotation about z plus ground-plane translation that takes ``src`` (N, 2) onto ``dst`` (N, 2)
+    in the least-squares sense (Kabsch without scale); N >= 2 distinct points."""
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 2 or len(src) < 2:
+        raise ValueError(f"fit_rigid_2d needs two (N, 2) point sets with N >= 2, got {src.shape} and {dst.shape}")
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - mu_s, dst - mu_d
+    # the angle that maximises sum(b . R a): atan2 of the summed cross and dot products
+    theta = np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+    c, s = np.cos(theta), np.sin(theta)
+    T = np.identity(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = mu_d - T[:2, :2] @ mu_s
+    return T

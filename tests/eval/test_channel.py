@@ -17,7 +17,7 @@ from coff.data.opv2v import OPV2VDataset
 from coff.data.types import AgentObservation, CoopFrame, GroundTruth
 
 from coff.eval.robustness import targets, write_robustness_report
-from coff.fusion.defence import dense_share, sender_disagrees
+from coff.fusion.defence import AGREE_MAX_OFFSET_M, dense_share, sender_agreement
 from coff.fusion.maxout import FCooperFusion
 from coff.geometry.boxes import points_in_boxes, world_to_sensor_boxes
 from coff.geometry.transforms import pose_to_matrix, yaw_of
@@ -146,17 +146,72 @@ def make_detector_tiny():
     return CooperativeDetector(tiny_model_config()).eval()
 
 
+def _cars(n: int = 6, seed: int = 2) -> np.ndarray:
+    """n confident cars spread over the receiver's grid, 4 m x 1.8 m x 1.5 m."""
+    rng = np.random.default_rng(seed)
+    return np.array([[x, y, -1, 4, 1.8, 1.5, 0] for x, y in zip(rng.uniform(8, 60, n), rng.uniform(-30, 30, n))])
+
+
+def _moved(boxes: np.ndarray, theta_deg: float, t: tuple[float, float]) -> np.ndarray:
+    c, s = math.cos(math.radians(theta_deg)), math.sin(math.radians(theta_deg))
+    out = boxes.copy()
+    out[:, :2] = boxes[:, :2] @ np.array([[c, -s], [s, c]]).T + np.asarray(t)
+    return out
+
+
 def test_agreement_gate_known_answers():
     rx = np.array([[10.0 * k, 0, -1, 4, 1.8, 1.5, 0] for k in range(1, 6)])
     scores = np.full(5, 0.9)
     shifted = rx.copy()
     shifted[:, 0] += 1.0
-    assert sender_disagrees(rx, scores, shifted, scores)[:2] == (True, 5)
+    found = sender_agreement(rx, scores, shifted, scores, correct=False)
+    assert (found.disagrees, found.shared, found.offset_m, found.correction) == (True, 5, 1.0, None)
     near = rx.copy()
     near[:, 1] += 0.1
-    assert sender_disagrees(rx, scores, near, scores)[0] is False
-    assert sender_disagrees(rx, scores, shifted[:2], scores[:2])[:2] == (False, 2)  # too few shared cars
-    assert sender_disagrees(rx, scores, shifted, np.full(5, 0.2))[0] is False  # unconfident: no evidence
+    assert sender_agreement(rx, scores, near, scores).disagrees is False
+    assert sender_agreement(rx, scores, near, scores).correction is None  # detection noise: left as claimed
+    few = sender_agreement(rx, scores, shifted[:2], scores[:2])
+    assert (few.disagrees, few.shared) == (False, 2)  # too few shared cars
+    assert sender_agreement(rx, scores, shifted, np.full(5, 0.2)).disagrees is False  # unconfident: no evidence
+
+
+def test_agreement_gate_corrects_a_pose_error_and_still_drops_a_replayed_map():
+    rx, scores = _cars(), np.full(6, 0.9)
+    # a localisation error of 0.9 m and 1.2 deg about the receiver: rotation and shift, all cars alike
+    claimed = _moved(rx, 1.2, (0.6, -0.7))
+    found = sender_agreement(rx, scores, claimed, scores)
+    assert found.offset_m > AGREE_MAX_OFFSET_M  # without the correction the gate would drop it
+    assert found.correction is not None and not found.disagrees and found.residual_m < 1e-6
+    back = _moved(claimed, 0.0, (0.0, 0.0))
+    back[:, :2] = claimed[:, :2] @ found.correction[:2, :2].T + found.correction[:2, 3]
+    np.testing.assert_allclose(back[:, :2], rx[:, :2], atol=1e-6)
+    assert math.degrees(math.atan2(found.correction[1, 0], found.correction[0, 0])) == pytest.approx(-1.2, abs=1e-6)
+    assert sender_agreement(rx, scores, claimed, scores, correct=False).disagrees  # the old gate: dropped
+    # a replayed map: every car moved its own way by ~1.2 m; no rigid fit explains it, so it is dropped
+    rng = np.random.default_rng(0)
+    replay = rx.copy()
+    replay[:, :2] += 1.2 * np.stack([np.cos(a := rng.uniform(0, 2 * np.pi, 6)), np.sin(a)], axis=1)
+    assert sender_agreement(rx, scores, replay, scores).disagrees
+    # cars close together fix no rotation: only the shift is corrected
+    close = rx.copy()
+    close[:, :2] = [[20, 0], [22, 3], [24, -2], [21, 6], [25, 2], [19, -4]]
+    found = sender_agreement(close, scores, _moved(close, 0.0, (0.5, 0.4)), scores)
+    np.testing.assert_allclose(found.correction[:2, :2], np.identity(2))
+    np.testing.assert_allclose(found.correction[:2, 3], [-0.5, -0.4], atol=1e-9)
+
+
+def test_corrected_frame_applies_the_correction_in_the_receiver_frame():
+    from coff.eval.receiver_defence import corrected_frame
+    from coff.fusion.defence import Agreement
+    from coff.geometry.transforms import sender_to_receiver
+
+    frame = _crowd(2)
+    C = pose_to_matrix([0.4, -0.3, 0, 0, 2.0, 0])  # x, y, z, roll, yaw, pitch
+    out = corrected_frame(frame, [1, 2], [Agreement(4, 0.8, C, 0.1), Agreement(4, 0.1)])
+    np.testing.assert_allclose(sender_to_receiver(out.agents[1].pose, out.receiver.pose),
+                               C @ sender_to_receiver(frame.agents[1].pose, frame.receiver.pose), atol=1e-12)
+    assert out.agents[2].pose is frame.agents[2].pose and out.receiver is frame.receiver  # no correction: as claimed
+    assert frame.agents[1].pose is not out.agents[1].pose  # the input frame is left as it was
 
 
 def test_dense_share():
@@ -177,7 +232,12 @@ def test_eval_channel_flags_are_seeded_and_recorded(format_roots, tmp_path):
     assert docs[0]["methods"] == docs[1]["methods"]  # the same command gives the same numbers
     channel = docs[0]["channel"]
     assert channel["perturbation"]["pose_noise"] == [0.4, 0.4] and channel["perturbation"]["seed"] == 7
-    assert channel["defence"]["enabled"] is True
+    assert channel["defence"]["enabled"] is True and channel["defence"]["correct_pose"] is True
+    assert channel["methods"] and all(0 <= m["corrected_sender_share"] <= 1 for m in channel["methods"].values())
+    assert main(base + ["--out", str(tmp_path / "fixed"), "--pose-correction", "off"]) == 0
+    fixed = json.loads((tmp_path / "fixed" / "metrics.json").read_text())["channel"]
+    assert fixed["defence"]["correct_pose"] is False
+    assert all(m["corrected_sender_share"] == 0 for m in fixed["methods"].values())
     assert main(base + ["--out", str(tmp_path / "off"), "--defence", "off"]) == 0
     off = json.loads((tmp_path / "off" / "metrics.json").read_text())
     assert off["channel"]["defence"]["enabled"] is False and off["channel"]["methods"] == {}

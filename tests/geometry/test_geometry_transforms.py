@@ -98,3 +98,42 @@ def test_transform_points_keeps_intensity_and_dtype():
     out = transform_points(pts, pose_to_matrix([1, 1, 0, 0, 90, 0]))
     assert out.dtype == np.float32
     np.testing.assert_allclose(out, [[1, 2, 0, 0.5], [-1, 1, 1, 0.25]], atol=1e-6)
+
+
+def _brute_force_rigid_fit(src, dst):
+    """Oracle: the angle by a fine search (then golden-section), the translation in closed form for it."""
+    def cost(theta):
+        R = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+        t = dst.mean(axis=0) - R @ src.mean(axis=0)
+        return float(np.sum((src @ R.T + t - dst) ** 2)), R, t
+
+    grid = np.linspace(-np.pi, np.pi, 20001)
+    lo = grid[int(np.argmin([cost(a)[0] for a in grid]))] - 4e-4
+    hi = lo + 8e-4
+    for _ in range(60):
+        a, b = lo + (hi - lo) * 0.382, lo + (hi - lo) * 0.618
+        lo, hi = (lo, b) if cost(a)[0] < cost(b)[0] else (a, hi)
+    return cost(0.5 * (lo + hi))
+
+
+def test_fit_rigid_2d_recovers_a_known_motion_and_matches_the_brute_force_oracle():
+    from coff.geometry.transforms import fit_rigid_2d
+
+    rng = np.random.default_rng(4)
+    src = rng.uniform(-30, 60, size=(7, 2))
+    theta, t = np.radians(-37.0), np.array([4.0, -2.5])
+    R = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    T = fit_rigid_2d(src, src @ R.T + t)
+    np.testing.assert_allclose(T[:2, :2], R, atol=1e-12)
+    np.testing.assert_allclose(T[:2, 3], t, atol=1e-10)
+    np.testing.assert_allclose(T[2:, :], np.identity(4)[2:, :])  # z and the last row untouched
+    noisy = src @ R.T + t + rng.normal(0, 0.5, size=src.shape)
+    T = fit_rigid_2d(src, noisy)
+    best, R_o, t_o = _brute_force_rigid_fit(src, noisy)
+    assert np.sum((src @ T[:2, :2].T + T[:2, 3] - noisy) ** 2) == pytest.approx(best, rel=1e-9)
+    np.testing.assert_allclose(T[:2, :2], R_o, atol=1e-6)
+    np.testing.assert_allclose(T[:2, 3], t_o, atol=1e-4)
+    with pytest.raises(ValueError, match="N >= 2"):
+        fit_rigid_2d(src[:1], noisy[:1])
+    with pytest.raises(ValueError, match="N >= 2"):
+        fit_rigid_2d(src, noisy[:3])
