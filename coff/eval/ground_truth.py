@@ -87,11 +87,24 @@ def receiver_visible(records: Sequence[FrameRecord], min_points: int = RECEIVER_
     Detections that match (BEV IoU >= ``iou_threshold``) one of the cars left out are dropped rather
     than counted as false positives, as KITTI's "don't care" regions are.
     """
+    return gt_subset(records, lambda points: points >= min_points, iou_threshold)
+
+
+def sender_only(records: Sequence[FrameRecord], iou_threshold: float = 0.5) -> list[FrameRecord]:
+    """Records whose GT is only the cars the receiver has no point on (what only the senders can add);
+    detections of the other cars are ignored, as in :func:`receiver_visible`."""
+    return gt_subset(records, lambda points: points == 0, iou_threshold)
+
+
+def gt_subset(records: Sequence[FrameRecord], keep_points, iou_threshold: float = 0.5) -> list[FrameRecord]:
+    """Records whose GT is the cars for which ``keep_points(receiver points per car)`` holds; detections
+    matching (BEV IoU >= ``iou_threshold``) a car left out are dropped, neither TP nor FP.  Records
+    without per-agent visibility are left out (the split is undefined there)."""
     out = []
     for r in records:
         if r.gt_receiver_points is None or np.any(r.gt_receiver_points < 0):
-            continue  # no per-agent visibility in the files: the filter is undefined
-        keep = r.gt_receiver_points >= min_points
+            continue
+        keep = np.asarray(keep_points(r.gt_receiver_points), dtype=bool)
         left_out = r.gt_boxes[~keep]
         detections, ignored = {}, {}
         for name, d in r.detections.items():

@@ -79,6 +79,22 @@ def heading_table(summary: dict) -> str:
     return _table(["|relative heading|", "frames", *methods], rows)
 
 
+def visibility_table(summary: dict) -> str:
+    """AP@0.5 on the cars the receiver sees and on those only a sender sees, overall and at 60-120 degrees."""
+    by = summary.get("by_receiver_visibility", {})
+    if not by:
+        return ""
+    methods = [m for m in METHOD_ORDER if m in by["sender_only"]]
+    rows = []
+    for subset, label in (("receiver_sees", "the receiver has points on"), ("sender_only", "only a sender sees")):
+        blocks = by[subset]
+        rows.append([label, "all", str(blocks[methods[0]]["all"]["gt"])] + [_pct(blocks[m]["all"]["ap"]) for m in methods])
+        for k, b in enumerate(blocks[methods[0]]["by_relative_heading"]):
+            rows.append([label, b["label"], str(b["gt"])] + [_pct(blocks[m]["by_relative_heading"][k]["ap"])
+                                                             for m in methods])
+    return _table(["cars", "|relative heading|", "cars counted", *methods], rows)
+
+
 def targets(summary: dict) -> dict:
     """The issue's targets on one protocol's summary: value, and whether it is met."""
     out = {}
@@ -139,7 +155,8 @@ def write_reproduce_report(summaries: dict[str, dict], out: Path) -> Path:
                   "### AP@0.5, all ranges", "", metric_table(summary, "ap"), "",
                   "### Recall@0.5, all ranges", "", metric_table(summary, "recall"), "",
                   "### Paired differences", "", comparison_table(summary), "",
-                  "### AP@0.5 by the senders' heading relative to the receiver", "", heading_table(summary), ""]
+                  "### AP@0.5 by the senders' heading relative to the receiver", "", heading_table(summary), "",
+                  "### AP@0.5 by who sees the car", "", visibility_table(summary), ""]
         found = targets(summary)
         all_targets[protocol] = found
         lines += ["### Targets", "", _table(["target", "measured", "verdict"], _target_rows(found)), ""]

@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from coff.eval import bandwidth, metrics, stats
-from coff.eval.ground_truth import RECEIVER_MIN_POINTS, receiver_visible
+from coff.eval.ground_truth import RECEIVER_MIN_POINTS, gt_subset, receiver_visible, sender_only
 from coff.eval.heading import ap_by_relative_heading
 from coff.eval.ranges import range_summaries
 from coff.eval.records import (BINS, KINDS, SCENARIOS, EvalConfig, ExperimentRun, FrameRecord, by_scenario,
@@ -49,6 +49,7 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
         "significance": intervals["significance"],
         "channel": channel_summary(records, main, cfg, context),
         "by_relative_heading": {m: ap_by_relative_heading(records, m, cfg) for m in cooperative},
+        "by_receiver_visibility": visibility_split(records, main, cfg),
         "ego_receiver_visible": {"min_receiver_points": RECEIVER_MIN_POINTS,
                                  **by_scenario(receiver_visible(records), "ego", cfg)},
         "improvement_coff_over_fcooper_pct": improvement_block(methods),
@@ -67,6 +68,17 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
         **studies(run, cfg, fusion_cfg, methods["coff"]["all"]),
         "s_distribution": s_distribution(records, run, fusion_cfg),
     }
+
+
+def visibility_split(records: Sequence[FrameRecord], main: Sequence[str], cfg: EvalConfig) -> dict:
+    """metrics.json ``by_receiver_visibility``: AP of each method on the cars the receiver has points
+    on, and on those it has none on (only a sender can add them), overall and by relative heading."""
+    out = {}
+    for name, subset in (("receiver_sees", gt_subset(records, lambda points: points > 0)),
+                         ("sender_only", sender_only(records))):
+        out[name] = {m: {"all": evaluate_records(subset, m, cfg)["all"],
+                         "by_relative_heading": ap_by_relative_heading(subset, m, cfg)} for m in main}
+    return out
 
 
 # ----------------------------------------------------------------------------- counts and gains

@@ -2,9 +2,10 @@
 import json
 
 import numpy as np
+import pytest
 
 from coff.data.types import Detections
-from coff.eval.ground_truth import receiver_visible
+from coff.eval.ground_truth import receiver_visible, sender_only
 from coff.eval.records import FrameRecord
 from coff.eval.reproduce import difference, targets, write_reproduce_report
 
@@ -56,3 +57,25 @@ def test_receiver_visible_keeps_seen_cars_and_ignores_detections_of_the_others()
     # the detection of the 2-point car is neither a TP nor an FP; the one at 50 m stays an FP
     np.testing.assert_allclose(kept.detections["ego"].boxes[:, 0], [10.1, 50.0])
     assert receiver_visible([FrameRecord("s", "multilane", "", "0", 0, gt, {})]) == []
+
+
+def test_sender_only_keeps_the_cars_the_receiver_has_no_point_on_and_the_report_splits_by_them():
+    from coff.eval.records import EvalConfig
+    from coff.eval.summaries import visibility_split
+
+    car = lambda x, y=0.0: [x, y, -1.0, 4.0, 1.8, 1.5, 0.0]
+    gt = np.array([car(10), car(30), car(45)])
+    record = FrameRecord("intersection_0_000", "intersection", "vlp16", "000000", 1, gt, {},
+                         gt_receiver_points=np.array([12, 0, 0]), sender_yaw_deg=[90.0])
+    # ego finds only the car it sees; late also finds one of the two sender-only cars
+    record.detections["ego"] = Detections(np.array([car(10.1)]), np.array([0.9]))
+    record.detections["late"] = Detections(np.array([car(10.1), car(30.1)]), np.array([0.9, 0.8]))
+    (only,) = sender_only([record])
+    np.testing.assert_array_equal(only.gt_boxes, gt[1:])
+    np.testing.assert_allclose(only.detections["late"].boxes[:, 0], [30.1])  # the seen car's box is ignored
+    split = visibility_split([record], ["ego", "late"], EvalConfig())
+    assert split["receiver_sees"]["ego"]["all"]["ap"] == pytest.approx(1.0)
+    assert split["sender_only"]["ego"]["all"]["gt"] == 2 and split["sender_only"]["ego"]["all"]["ap"] == 0.0
+    assert split["sender_only"]["late"]["all"]["recall"] == pytest.approx(0.5)
+    at_right_angles = [b for b in split["sender_only"]["late"]["by_relative_heading"] if b["label"] == "60-120"]
+    assert at_right_angles[0]["frames"] == 1 and at_right_angles[0]["recall"] == pytest.approx(0.5)
