@@ -377,11 +377,21 @@ AGREE_SCORE = 0.5  # boxes this confident take part in the comparison
 AGREE_PAIR_M = 2.0  # a receiver box and a sender box closer than this are the same car (parked cars stand ~2.5 m apart)
 AGREE_MIN_PAIRS = 3  # fewer shared cars: no evidence either way, the sender is kept
 AGREE_MAX_OFFSET_M = 0.6  # median distance of the shared cars above which the sender is misaligned
-# pose correction: above detection noise (~0.2 m) the claimed pose is refitted on the shared cars ...
-AGREE_CORRECT_M = 0.3
-AGREE_CORRECT_GAIN = 0.7  # ... and kept when the fit brings their median offset below this share of the claimed one
-AGREE_FIT_ROUNDS = 3  # pair, fit, pair again (ICP): a 1 m error pairs only some of the cars at first
-AGREE_ROTATE_SPREAD_M = 5.0  # shared cars closer together than this (RMS about their centre) fix no rotation
+
+
+@dataclass(frozen=True)
+class PoseFit:
+    """When the agreement gate refits a sender's claimed pose on the shared cars (``sender_agreement``)."""
+
+    # the claimed offset above which a fit is tried. Box centres carry a view-dependent bias (a car
+    # seen from the other side is boxed toward its visible face), which a rigid fit cannot tell from a
+    # pose error: below the gate's own limit a fit moves honest senders more often than it helps
+    # (bench/pose_correction.py), so only senders the gate would otherwise drop are refitted
+    min_offset_m: float = AGREE_MAX_OFFSET_M
+    max_residual_m: float = 0.3  # the fit is kept when the shared cars then agree to this (detection noise)
+    rounds: int = 3  # pair, fit, pair again (ICP): a 1 m error pairs only some of the cars at first
+    rotate_spread_m: float = 5.0  # shared cars closer together than this (RMS about their centre) fix no rotation
+    rotate_pairs: int = 4  # and fewer pairs than this fix a shift only (three pairs fit almost any rigid motion)
 
 
 @dataclass(frozen=True)
@@ -405,14 +415,14 @@ class Agreement:
 
 
 def sender_agreement(receiver_boxes: np.ndarray, receiver_scores: np.ndarray, sender_boxes: np.ndarray,
-                     sender_scores: np.ndarray, correct: bool = True) -> Agreement:
+                     sender_scores: np.ndarray, correct: bool = True, fit: PoseFit = PoseFit()) -> Agreement:
     """Compare a sender's own boxes (in the receiver frame, by its claimed pose) with the receiver's.
 
-    A wrong pose (localisation error) shifts all the cars both see alike, so with ``correct`` a pose
-    off by more than detection noise is refitted on them (rigid, ground plane; the rotation only when
-    they spread far enough to fix one).  A stale or replayed map moves the cars each its own way,
-    which no rigid fit explains: its residual stays and the gate drops it.  Honest senders agree to
-    detection noise (~0.2 m) and are left as claimed.  Without ``AGREE_MIN_PAIRS`` shared cars there
+    A wrong pose (localisation error) shifts all the cars both see alike, so with ``correct`` a sender
+    the gate would drop is refitted on them (rigid, ground plane; the rotation only from enough cars
+    spread far enough to fix one) and kept if they then agree (``PoseFit``).  A stale or replayed map
+    moves the cars each its own way, which no rigid fit explains: its residual stays and the gate
+    drops it.  Honest senders agree to detection noise (~0.2 m) and are left as claimed.  Without ``AGREE_MIN_PAIRS`` shared cars there
     is no evidence and the sender is kept as it is.
     """
     rx = np.asarray(receiver_boxes)[np.asarray(receiver_scores) >= AGREE_SCORE][:, :2].astype(np.float64)
@@ -423,16 +433,16 @@ def sender_agreement(receiver_boxes: np.ndarray, receiver_scores: np.ndarray, se
     if len(dist) < AGREE_MIN_PAIRS:
         return Agreement(len(dist), 0.0)
     claimed = Agreement(len(dist), float(np.median(dist)))
-    if not correct or claimed.offset_m <= AGREE_CORRECT_M:
+    if not correct or claimed.offset_m <= fit.min_offset_m:
         return claimed
     T = np.identity(4)
-    for _ in range(AGREE_FIT_ROUNDS):
-        T = _fit_shared(tx[ti] @ T[:2, :2].T + T[:2, 3], rx[ri]) @ T
+    for _ in range(fit.rounds):
+        T = _fit_shared(tx[ti] @ T[:2, :2].T + T[:2, 3], rx[ri], fit) @ T
         ri, ti, moved = _shared_cars(rx, tx @ T[:2, :2].T + T[:2, 3])
         if len(moved) < AGREE_MIN_PAIRS:
             return claimed
     residual = float(np.median(moved))
-    if residual > AGREE_CORRECT_GAIN * claimed.offset_m:
+    if residual > fit.max_residual_m:
         return claimed
     return Agreement(len(moved), claimed.offset_m, T, residual)
 
@@ -446,9 +456,10 @@ def _shared_cars(rx: np.ndarray, tx: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return np.flatnonzero(keep), nearest[keep], dist[keep]
 
 
-def _fit_shared(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """The rigid ground-plane fit of the pairs; a translation alone when they are too close together."""
-    if np.sqrt(np.mean(np.sum((src - src.mean(axis=0)) ** 2, axis=1))) >= AGREE_ROTATE_SPREAD_M:
+def _fit_shared(src: np.ndarray, dst: np.ndarray, fit: PoseFit) -> np.ndarray:
+    """The rigid ground-plane fit of the pairs; a shift alone when they are too few or too close together."""
+    spread = np.sqrt(np.mean(np.sum((src - src.mean(axis=0)) ** 2, axis=1)))
+    if len(src) >= fit.rotate_pairs and spread >= fit.rotate_spread_m:
         return fit_rigid_2d(src, dst)
     T = np.identity(4)
     T[:2, 3] = np.median(dst - src, axis=0)

@@ -198,6 +198,11 @@ def test_agreement_gate_corrects_a_pose_error_and_still_drops_a_replayed_map():
     found = sender_agreement(close, scores, _moved(close, 0.0, (0.5, 0.4)), scores)
     np.testing.assert_allclose(found.correction[:2, :2], np.identity(2))
     np.testing.assert_allclose(found.correction[:2, 3], [-0.5, -0.4], atol=1e-9)
+    # three shared cars fit almost any rigid motion: they fix a shift only, however far apart
+    found = sender_agreement(rx[:3], scores[:3], _moved(rx[:3], 0.0, (0.7, 0.0)), scores[:3])
+    np.testing.assert_allclose(found.correction[:2, :2], np.identity(2))
+    # below the gate's limit nothing is refitted: a view-dependent box bias looks like a small shift
+    assert sender_agreement(rx, scores, _moved(rx, 0.0, (0.4, 0.0)), scores).correction is None
 
 
 def test_corrected_frame_applies_the_correction_in_the_receiver_frame():
