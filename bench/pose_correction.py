@@ -14,7 +14,7 @@ transform.  Then for each Gaussian pose error (sigma of x, y and yaw, as ``coff 
 
 The pose error of a transform is the mean distance, over probe points spread over the receiver's grid
 (every 10 m in x in [5, 65], y in [-35, 35]), between where it and the true transform put them.
-Printed per level and rule: the senders refitted, dropped and kept as claimed, the median error of the
+Printed per level and rule: the senders with evidence (>= 3 shared confident cars), refitted and dropped, the median error of the
 refitted ones before and after, the share of fits that made the error smaller, and the mean error over
 all senders that are fused (dropped ones left out).
 
@@ -32,7 +32,7 @@ from tqdm import tqdm
 from coff.channel.perturb import Perturbation, perturb_frame
 from coff.data.datasets import open_dataset
 from coff.fusion.config import FusionConfig
-from coff.fusion.defence import PoseFit, sender_agreement
+from coff.fusion.defence import AGREE_MIN_PAIRS, PoseFit, sender_agreement
 from coff.eval.encoding import decode
 from coff.geometry.boxes import transform_boxes
 from coff.geometry.transforms import sender_to_receiver
@@ -74,13 +74,15 @@ def judge(rule, dets, frame, noisy) -> list[dict]:
             found = dataclasses.replace(found, correction=None, residual_m=None)
         used = claimed if found.correction is None else found.correction @ claimed
         rows.append({"before": pose_error_m(claimed, true), "after": pose_error_m(used, true),
-                     "fitted": found.correction is not None, "dropped": found.disagrees})
+                     "fitted": found.correction is not None, "dropped": found.disagrees,
+                     "evidence": found.shared >= AGREE_MIN_PAIRS})
     return rows
 
 
 def table(results: dict) -> str:
-    lines = ["| pose error (sigma) | rule | senders | refitted | dropped | refitted: error before → after (median, m) "
-             "| fits that helped | mean error of the fused senders (m) |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| pose error (sigma) | rule | senders | with >= 3 shared cars | refitted | dropped | refitted: error before "
+             "→ after (median, m) | fits that helped | mean error of the fused senders (m) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for level, by_rule in results.items():
         for name, rows in by_rule.items():
             fitted = [r for r in rows if r["fitted"]]
@@ -88,7 +90,8 @@ def table(results: dict) -> str:
             change = (f"{np.median([r['before'] for r in fitted]):.2f} → {np.median([r['after'] for r in fitted]):.2f}"
                       if fitted else "–")
             helped = f"{np.mean([r['after'] < r['before'] for r in fitted]):.0%}" if fitted else "–"
-            lines.append(f"| {level} | {name} | {len(rows)} | {len(fitted) / len(rows):.1%} | "
+            lines.append(f"| {level} | {name} | {len(rows)} | {np.mean([r['evidence'] for r in rows]):.0%} | "
+                         f"{len(fitted) / len(rows):.1%} | "
                          f"{np.mean([r['dropped'] for r in rows]):.1%} | {change} | {helped} | "
                          f"{np.mean(fused) if fused else float('nan'):.2f} |")
     return "\n".join(lines)
