@@ -422,8 +422,8 @@ def sender_agreement(receiver_boxes: np.ndarray, receiver_scores: np.ndarray, se
     the gate would drop is refitted on them (rigid, ground plane; the rotation only from enough cars
     spread far enough to fix one) and kept if they then agree (``PoseFit``).  A stale or replayed map
     moves the cars each its own way, which no rigid fit explains: its residual stays and the gate
-    drops it.  Honest senders agree to detection noise (~0.2 m) and are left as claimed.  Without ``AGREE_MIN_PAIRS`` shared cars there
-    is no evidence and the sender is kept as it is.
+    drops it.  Honest senders agree to detection noise (~0.2 m) and are left as claimed.  Without
+    ``AGREE_MIN_PAIRS`` shared cars there is no evidence and the sender is kept as it is.
     """
     rx = np.asarray(receiver_boxes)[np.asarray(receiver_scores) >= AGREE_SCORE][:, :2].astype(np.float64)
     tx = np.asarray(sender_boxes)[np.asarray(sender_scores) >= AGREE_SCORE][:, :2].astype(np.float64)
