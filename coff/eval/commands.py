@@ -108,8 +108,8 @@ def _pair(text: str) -> tuple[float, float]:
 
 def _add_pose_correction(p) -> None:
     p.add_argument("--pose-correction", choices=("on", "off"), default="on",
-                   help="with the defence on: the agreement gate refits a sender's pose on the cars both see "
-                        "when they sit off by more than detection noise (default on; docs/robustness.md)")
+                   help="with the defence on: the agreement gate refits the pose of a sender it would drop on the "
+                        "cars both see, and keeps it if they then agree (default on; docs/robustness.md)")
 
 
 def add_channel_arguments(p: argparse.ArgumentParser) -> None:
