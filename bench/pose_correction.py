@@ -23,7 +23,6 @@ all senders that are fused (dropped ones left out).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
 import numpy as np
 import torch
@@ -33,17 +32,16 @@ from coff.channel.perturb import Perturbation, perturb_frame
 from coff.data.datasets import open_dataset
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import AGREE_MIN_PAIRS, PoseFit, sender_agreement
-from coff.eval.encoding import decode
+from coff.eval.encoding import encode_frame
 from coff.geometry.boxes import transform_boxes
 from coff.geometry.transforms import sender_to_receiver
 from coff.model.detector import load_detector
 
 RULES = {
     "gate only": None,
-    "fit from 0.3 m": PoseFit(min_offset_m=0.3, max_residual_m=float("inf"), rotate_pairs=3),
+    "fit from 0.3 m": PoseFit(min_offset_m=0.3, max_residual_m=float("inf"), max_residual_share=0.7, rotate_pairs=3),
     "fit from 0.6 m": PoseFit(),
 }
-GAIN_OF_FIRST_RULE = 0.7  # the first rule kept a fit that left <= 0.7 of the claimed offset
 PROBES = np.array([[x, y, 0.0, 1.0] for x in range(5, 70, 10) for y in range(-35, 40, 10)], dtype=np.float64)
 
 
@@ -51,12 +49,6 @@ def pose_error_m(T_used: np.ndarray, T_true: np.ndarray) -> float:
     """Mean distance between the probe points as placed by the two transforms (receiver frame)."""
     a, b = PROBES @ T_used.T, PROBES @ T_true.T
     return float(np.mean(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])))
-
-
-def own_detections(detector, frame, score_threshold: float = 0.1):
-    with torch.no_grad():
-        maps = detector.encode_batch([torch.from_numpy(a.points) for a in frame.agents])
-    return decode(detector, maps, FusionConfig(), score_threshold)
 
 
 def judge(rule, dets, frame, noisy) -> list[dict]:
@@ -69,9 +61,6 @@ def judge(rule, dets, frame, noisy) -> list[dict]:
         boxes = transform_boxes(dets[k].boxes, claimed)
         found = sender_agreement(receiver.boxes, receiver.scores, boxes, dets[k].scores, correct=rule is not None,
                                  fit=rule or PoseFit())
-        if rule is RULES.get("fit from 0.3 m") and found.correction is not None \
-                and found.residual_m > GAIN_OF_FIRST_RULE * found.offset_m:
-            found = dataclasses.replace(found, correction=None, residual_m=None)
         used = claimed if found.correction is None else found.correction @ claimed
         rows.append({"before": pose_error_m(claimed, true), "after": pose_error_m(used, true),
                      "fitted": found.correction is not None, "dropped": found.disagrees,
@@ -116,7 +105,8 @@ def main() -> None:
         frame = dataset[i]
         if len(frame.agents) < 2:
             continue
-        dets = own_detections(detector, frame)
+        # each agent's own boxes in its own frame, as the eval's gate gets them
+        dets = encode_frame(detector, frame, range(1, len(frame.agents)), FusionConfig()).agents_detected(0.1)
         for s, level in zip(levels, results):
             for seed in range(args.seeds if s > 0 else 1):
                 noisy = perturb_frame(frame, Perturbation(pose_noise=(s, s), seed=seed))

@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from coff.eval import bandwidth, metrics, stats
-from coff.eval.ground_truth import RECEIVER_MIN_POINTS, gt_subset, receiver_visible, sender_only
+from coff.eval.ground_truth import RECEIVER_MIN_POINTS, receiver_visible, sender_only
 from coff.eval.heading import ap_by_relative_heading
 from coff.eval.ranges import range_summaries
 from coff.eval.records import (BINS, KINDS, SCENARIOS, EvalConfig, ExperimentRun, FrameRecord, by_scenario,
@@ -74,7 +74,7 @@ def visibility_split(records: Sequence[FrameRecord], main: Sequence[str], cfg: E
     """metrics.json ``by_receiver_visibility``: AP of each method on the cars the receiver has points
     on, and on those it has none on (only a sender can add them), overall and by relative heading."""
     out = {}
-    for name, subset in (("receiver_sees", gt_subset(records, lambda points: points > 0)),
+    for name, subset in (("receiver_sees", receiver_visible(records, min_points=1)),
                          ("sender_only", sender_only(records))):
         out[name] = {m: {"all": evaluate_records(subset, m, cfg)["all"],
                          "by_relative_heading": ap_by_relative_heading(subset, m, cfg)} for m in main}

@@ -389,6 +389,7 @@ class PoseFit:
     # (bench/pose_correction.py), so only senders the gate would otherwise drop are refitted
     min_offset_m: float = AGREE_MAX_OFFSET_M
     max_residual_m: float = 0.3  # the fit is kept when the shared cars then agree to this (detection noise)
+    max_residual_share: float = math.inf  # ... and to this share of the claimed offset (the first rule tried: 0.7)
     rounds: int = 3  # pair, fit, pair again (ICP): a 1 m error pairs only some of the cars at first
     rotate_spread_m: float = 5.0  # shared cars closer together than this (RMS about their centre) fix no rotation
     rotate_pairs: int = 4  # and fewer pairs than this fix a shift only (three pairs fit almost any rigid motion)
@@ -442,7 +443,7 @@ def sender_agreement(receiver_boxes: np.ndarray, receiver_scores: np.ndarray, se
         if len(moved) < AGREE_MIN_PAIRS:
             return claimed
     residual = float(np.median(moved))
-    if residual > fit.max_residual_m:
+    if residual > min(fit.max_residual_m, fit.max_residual_share * claimed.offset_m):
         return claimed
     return Agreement(len(moved), claimed.offset_m, T, residual)
 
