@@ -45,7 +45,7 @@ def time_frames(lidar: str, n_scenes: int, n_frames: int) -> list[float]:
 
 def motivation(kind: str, n_senders: int, n_scenes: int, n_frames: int) -> dict:
     """Share of in-range GT vehicles the receiver barely sees (<5 points) but a sender sees (>=5)."""
-    grid = BEVGrid()  # receiver range x in [0, 70.4], y in [-40, 40]
+    grid = BEVGrid()  # receiver range x in [-70.4, 70.4], y in [-40, 40]
     total = hidden_seen = seen_any = occluded = 0
     for seed in range(n_scenes):
         cfg = SimConfig(scenario=kind, lidar="vlp16", n_senders=n_senders, n_frames=n_frames, seed=seed,

@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     before = warnings.formatwarning
     warnings.formatwarning = lambda message, *_: f"coff {args.command}: warning: {one_line(str(message))}\n"
+    backend = _set_backend(getattr(args, "backend", None))
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt as err:
@@ -59,6 +60,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         warnings.formatwarning = before
+        _set_backend(backend)
+
+
+def _set_backend(backend: str | None) -> str | None:
+    """A command's ``--backend`` becomes what coff.model.detector.load_detector uses; returns the one before."""
+    if backend is None:
+        return None
+    from coff.model.runtime import set_default_backend
+
+    return set_default_backend(backend)
 
 
 def one_line(message: str) -> str:

@@ -2,7 +2,7 @@
 # Every key is a field of coff.model.config.ModelConfig / TrainConfig; unknown keys are errors.
 model:
   grid:
-    x_range: [0.0, 70.4]
+    x_range: [-70.4, 70.4]
     y_range: [-40.0, 40.0]
     z_range: [-3.0, 1.0]
     cell: 0.4

@@ -4,7 +4,7 @@
 model:
   grid:
     x_range:
-    - 0.0
+    - -70.4
     - 70.4
     y_range:
     - -40.0

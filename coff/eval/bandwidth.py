@@ -14,6 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
+from coff.v2v.wire_sizes import SIGNATURE_BYTES  # the signature's upper bound, added to unsigned wire sizes
+
 FLOAT32_BYTES = 4
 FLOAT16_BYTES = 2
 POINT_FIELDS = 4  # x, y, z, intensity
@@ -61,9 +63,6 @@ def nonzero_cells(feature_map) -> int:
 def boxes_bytes(n_boxes: int) -> int:
     """Bytes of a box list sent as float32 (x, y, z, l, w, h, yaw, score): late fusion's payload."""
     return int(n_boxes) * BOX_FIELDS_ON_WIRE * FLOAT32_BYTES
-
-
-SIGNATURE_BYTES = 72  # upper bound of a DER ECDSA P-256 signature, added to unsigned wire sizes
 
 
 def wire_bytes(feature_map, grid) -> int | None:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from coff.data.datasets import add_dataset_arguments, resolve_split
 from coff.eval.records import GT_RULES, PROTOCOLS
+from coff.geometry.grid import EVAL_REGIONS
+from coff.model.runtime import add_backend_argument
 
 
 def add_commands(subparsers) -> None:
@@ -50,6 +52,7 @@ def _add_calibrate(subparsers) -> None:
     p.add_argument("--max-frames", type=int, help="use at most this many frames per split")
     p.add_argument("--min-points", type=int, default=1)
     p.add_argument("--device", default="auto")
+    add_backend_argument(p)
     add_dataset_arguments(p)
     p.set_defaults(func=cmd_calibrate)
 
@@ -160,6 +163,10 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="which GT boxes count: coff (BEV centre in range, >= --min-points points) or opencood "
                         "(all 8 corners inside the x, y, z range, no visibility test; docs/data-format.md)")
     p.add_argument("--iou", choices=("bev", "3d"), default="bev")
+    p.add_argument("--region", choices=tuple(EVAL_REGIONS),
+                   help="where GT and detections are scored: grid (the receiver's whole 360-degree grid) or paper "
+                        "(the CoFF paper's front crop, x in [0, 70.4] m, y in [-40, 40] m); default: paper under "
+                        "--protocol paper, grid otherwise")
     p.add_argument("--message", default="", metavar="SPEC",
                    help="fuse what the receiver decodes from real V2V messages of this setting, e.g. full, "
                         "sparse8, sparse16,select=0.3:2 (docs/wire-format.md); bytes and AP in one report")
@@ -173,6 +180,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=int)
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals (0: none)")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    add_backend_argument(p)
 
 
 def _configs(args):
@@ -187,11 +195,18 @@ def _configs(args):
         raise ValueError(f"--min-points must be >= 0, got {args.min_points}")
     fusion_cfg = FusionConfig.from_yaml(args.fusion_config) if getattr(args, "fusion_config", None) else FusionConfig()
     cfg = EvalConfig(min_points=args.min_points, iou=getattr(args, "iou", "bev"), gt_rule=getattr(args, "gt_rule", "coff"),
+                     region=eval_region(args),
                      bootstrap=getattr(args, "bootstrap", 1000), message=_message(_message_spec(args)),
                      **_link(args),
                      sensitivity=not getattr(args, "no_studies", False),
                      senders_study=not getattr(args, "no_studies", False))
     return fusion_cfg, cfg
+
+
+def eval_region(args) -> str:
+    """``--region``, or the protocol's own: the paper's front crop under ``--protocol paper``, the grid otherwise."""
+    region = getattr(args, "region", None)
+    return region or ("paper" if getattr(args, "protocol", None) == "paper" else "grid")
 
 
 def _message_spec(args) -> str:

@@ -31,7 +31,7 @@ from coff.eval import bandwidth
 from coff.eval.camera_filter import camera_filtered
 from coff.eval.demo_data import read_lidars
 from coff.eval.encoding import EncodedFrame, encode_detectors, encode_frame, info_dict, run_variants
-from coff.eval.ground_truth import counted_gt, receiver_points
+from coff.eval.ground_truth import counted_gt, in_sender_maps, receiver_points
 from coff.eval.protocols import TRAINED, WeightSet, build_variants, load_weight_set, paper_weights
 from coff.eval.received import arm_attack, deliver_on_link, received_frames, selected_senders
 from coff.eval.receiver_defence import FrameDefence
@@ -137,6 +137,7 @@ def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Varia
                          gt_receiver_points=receiver_points(frame, grid, cfg))
     # 2. what the receiver gets: the senders it uses
     senders = selected_senders(frame, fusion_cfg)
+    record.gt_in_sender_map = in_sender_maps(frame, grid, cfg, senders)
     # 3. the defence's agreement gate, on the boxes late fusion decodes anyway
     late_key = weights.key("late")
     late = encode_frame(weights.detectors[late_key], frame, senders, weights.fusion_for(late_key, fusion_cfg),

@@ -7,6 +7,7 @@
   trucks taller than the z range never do.
 * A frame with a camera (KITTI) keeps only the boxes in its field of view: its labels cover
   nothing else (the detections' side of that rule is :mod:`coff.eval.camera_filter`).
+* ``EvalConfig.region`` "paper" keeps only the boxes in the paper's front crop (x in [0, 70.4] m).
 * The single-vehicle target (:func:`receiver_visible`) counts only the cars the receiver itself
   sees with >= :data:`RECEIVER_MIN_POINTS` points.
 """
@@ -22,7 +23,7 @@ from coff.eval import metrics
 from coff.eval.records import EvalConfig, FrameRecord
 from coff.geometry.boxes import box_corners, points_in_boxes
 from coff.geometry.camera import boxes_in_fov
-from coff.geometry.grid import BEVGrid
+from coff.geometry.grid import BEVGrid, region_mask
 from coff.geometry.iou import bev_iou
 
 RECEIVER_MIN_POINTS = 5  # the single-vehicle target counts cars with >= 5 points of the receiver's own
@@ -60,6 +61,9 @@ def _counted_mask(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> tuple[np.
     if frame.camera is not None and len(boxes):
         in_fov = boxes_in_fov(boxes, frame.camera)
         in_range, keep = in_range & in_fov, keep & in_fov
+    if cfg.region != "grid" and len(boxes):
+        in_region = region_mask(boxes[:, :2], cfg.region)
+        in_range, keep = in_range & in_region, keep & in_region
     return boxes, keep, in_range
 
 
@@ -78,6 +82,37 @@ def receiver_points(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig) -> np.ndar
     _, keep, _ = _counted_mask(frame, grid, cfg)
     own = frame.gt.visibility.get(frame.receiver.cav_id) if frame.gt.visibility else None
     return np.asarray(own)[keep].astype(np.int64) if own is not None else np.full(int(keep.sum()), -1)
+
+
+def in_sender_maps(frame: CoopFrame, grid: BEVGrid, cfg: EvalConfig, senders: Sequence[int]) -> np.ndarray:
+    """(M,) bool per counted GT box (the order of :func:`counted_gt`): some sender of ``senders``
+    (indices into ``frame.agents``) has a point on the car and the car's centre lies inside that
+    sender's own grid, so the sender's map (and its boxes) can carry it.  Uses the true poses."""
+    _, keep, _ = _counted_mask(frame, grid, cfg)
+    covered = np.zeros(int(keep.sum()), dtype=bool)
+    if not frame.gt.visibility or not covered.size:
+        return covered
+    for i in senders:
+        agent = frame.agents[i]
+        seen = frame.gt.visibility.get(agent.cav_id)
+        if seen is None:
+            continue
+        pose = agent.true_pose if agent.true_pose is not None else agent.pose
+        centres = frame.gt.in_sensor_frame(pose)[keep]
+        covered |= (np.asarray(seen)[keep] > 0) & grid.contains(centres[:, :2])
+    return covered
+
+
+def sender_map_coverage(records: Sequence[FrameRecord]) -> dict:
+    """Of the counted cars only a sender sees (no receiver point), how many lie inside a sender's map."""
+    only = covered = 0
+    for r in records:
+        if r.gt_receiver_points is None or r.gt_in_sender_map is None or np.any(r.gt_receiver_points < 0):
+            continue
+        sender_only_cars = r.gt_receiver_points == 0
+        only += int(sender_only_cars.sum())
+        covered += int((sender_only_cars & r.gt_in_sender_map).sum())
+    return {"sender_only": only, "in_sender_map": covered, "share": covered / only if only else None}
 
 
 def receiver_visible(records: Sequence[FrameRecord], min_points: int = RECEIVER_MIN_POINTS,
@@ -113,6 +148,7 @@ def gt_subset(records: Sequence[FrameRecord], keep_points, iou_threshold: float 
             detections[name] = Detections(d.boxes[~ignore], d.scores[~ignore])
             if name in r.ignored:
                 ignored[name] = r.ignored[name][~ignore]
+        in_map = None if r.gt_in_sender_map is None else r.gt_in_sender_map[keep]
         out.append(dataclasses.replace(r, gt_boxes=r.gt_boxes[keep], gt_receiver_points=r.gt_receiver_points[keep],
-                                       detections=detections, ignored=ignored))
+                                       gt_in_sender_map=in_map, detections=detections, ignored=ignored))
     return out

@@ -24,13 +24,8 @@ from coff.eval.camera_filter import camera_filtered
 from coff.eval.ground_truth import counted_gt
 from coff.eval.records import EvalConfig, FrameRecord, by_scenario, scenario_kind
 from coff.eval.summaries import counts_block
+from coff.fusion.prediction_file import grid_record  # written by coff detect, checked here
 from coff.geometry.grid import BEVGrid
-
-
-def grid_record(grid: BEVGrid) -> dict:
-    """The grid fields a prediction file carries (the evaluation range depends on them)."""
-    return {"x_range": list(grid.x_range), "y_range": list(grid.y_range), "z_range": list(grid.z_range),
-            "cell": grid.cell, "stride": grid.stride}
 
 
 def read_prediction(path: Path) -> dict:

@@ -17,7 +17,7 @@ from coff.data.types import CoopFrame, Detections
 from coff.eval import metrics
 from coff.fusion.config import FusionConfig
 from coff.geometry.conventions import NEAR_FAR_SPLIT_M
-from coff.geometry.grid import BEVGrid
+from coff.geometry.grid import EVAL_REGIONS, BEVGrid
 
 KINDS = ("multilane", "intersection", "parking")  # the paper's three table rows
 SCENARIOS = (*KINDS, "all")
@@ -38,6 +38,9 @@ class EvalConfig:
     min_points: int = 1  # GT counts with >= this many points in any agent; 0 = every car in range
     gt_rule: str = "coff"  # "coff": BEV centre in range + min_points; "opencood": all 8 corners in range (x, y, z)
     iou: str = "bev"  # "bev" or "3d"
+    # where GT and detections are scored (coff.geometry.grid.EVAL_REGIONS): "grid" = the receiver's whole
+    # grid (360 degrees); "paper" = the CoFF paper's KITTI front crop, x in [0, 70.4] m, y in [-40, 40] m
+    region: str = "grid"
     sensitivity: bool = True  # CoFF with Y = 1..5 and X constants scaled
     senders_study: bool = True  # 1, 2, 3 senders
     y_values: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
@@ -62,6 +65,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.iou must be 'bev' or '3d', got {self.iou!r}")
         if self.min_points < 0:
             raise ValueError("EvalConfig.min_points must be >= 0")
+        if self.region not in EVAL_REGIONS:
+            raise ValueError(f"EvalConfig.region must be one of {tuple(EVAL_REGIONS)}, got {self.region!r}")
         if self.gt_rule not in GT_RULES:
             raise ValueError(f"EvalConfig.gt_rule must be one of {GT_RULES}, got {self.gt_rule!r}")
         self.y_values = tuple(float(v) for v in self.y_values)
@@ -121,6 +126,7 @@ class FrameRecord:
     link: dict[str, int] = field(default_factory=dict)  # with a link model: messages, late, lost this frame
     sender_yaw_deg: list[float] = field(default_factory=list)  # each used sender's heading relative to the receiver
     gt_receiver_points: np.ndarray | None = None  # (M,) receiver's own points on each counted GT box
+    gt_in_sender_map: np.ndarray | None = None  # (M,) bool: a used sender sees the car inside its own grid
     ignored: dict[str, np.ndarray] = field(default_factory=dict)  # variant -> (N,) in a DontCare region (KITTI)
     undefended: dict[str, Detections] = field(default_factory=dict)  # variant -> detections before the box filter
     defence: dict[str, DefenceRecord] = field(default_factory=dict)  # variant -> what the defence did

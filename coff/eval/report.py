@@ -296,6 +296,20 @@ def gt_section(summary: dict) -> list[str]:
                                "GT counted", "excluded", "near", "far"], rows), ""]
 
 
+def visibility_section(summary: dict) -> list[str]:
+    """Who sees each car: coverage of the sender-only cars, and every method's AP on each side of the split."""
+    from coff.eval.reproduce import coverage_table, visibility_table
+
+    if not summary.get("by_receiver_visibility"):
+        return []
+    return ["## Who sees each car", "",
+            "Counted cars the receiver has no point on can only come from a sender. The first table gives how "
+            "many of them lie inside the grid of a sender that sees them (what its map and its boxes can carry); "
+            "the second, each method's AP@0.5 on the cars the receiver sees and on those only a sender sees, "
+            "by the senders' heading relative to the receiver.", "",
+            coverage_table(summary), "", visibility_table(summary), ""]
+
+
 def paper_section(summary: dict) -> list[str]:
     return ["## The paper's table", "", PAPER_METRIC_NOTE, "",
             "### Ours: recall (%) near / far", "", paper_style_table(summary, "recall"), "",
@@ -437,6 +451,7 @@ def write_report(summary: dict, figs: dict[str, Path], out: Path) -> Path:
     """report.md: the tables and figures, in the order of the paper's experiment section."""
     out = Path(out)
     lines = header_section(summary) + gt_section(summary) + paper_section(summary)
+    lines += visibility_section(summary)
     for section in (per_frame_section, range_section, threshold_section, senders_section, bandwidth_section,
                     sensitivity_section, s_section):
         lines += section(summary, figs, out)

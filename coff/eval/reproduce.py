@@ -95,6 +95,14 @@ def visibility_table(summary: dict) -> str:
     return _table(["cars", "|relative heading|", "cars counted", *methods], rows)
 
 
+def coverage_table(summary: dict) -> str:
+    """Per scenario: the counted cars only a sender sees, and the share of them inside that sender's map."""
+    cov = summary.get("sender_map_coverage", {})
+    rows = [[kind, str(c["sender_only"]), str(c["in_sender_map"]), _pct(c["share"])]
+            for kind, c in cov.items() if c["sender_only"]]
+    return _table(["scenario", "cars only a sender sees", "inside that sender's map", "share"], rows) if rows else ""
+
+
 def targets(summary: dict) -> dict:
     """The issue's targets on one protocol's summary: value, and whether it is met."""
     out = {}
@@ -156,7 +164,8 @@ def write_reproduce_report(summaries: dict[str, dict], out: Path) -> Path:
                   "### Recall@0.5, all ranges", "", metric_table(summary, "recall"), "",
                   "### Paired differences", "", comparison_table(summary), "",
                   "### AP@0.5 by the senders' heading relative to the receiver", "", heading_table(summary), "",
-                  "### AP@0.5 by who sees the car", "", visibility_table(summary), ""]
+                  "### AP@0.5 by who sees the car", "", visibility_table(summary), "",
+                  "### Cars only a sender sees, inside its map", "", coverage_table(summary), ""]
         found = targets(summary)
         all_targets[protocol] = found
         lines += ["### Targets", "", _table(["target", "measured", "verdict"], _target_rows(found)), ""]

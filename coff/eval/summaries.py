@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from coff.eval import bandwidth, metrics, stats
-from coff.eval.ground_truth import RECEIVER_MIN_POINTS, receiver_visible, sender_only
+from coff.eval.ground_truth import RECEIVER_MIN_POINTS, receiver_visible, sender_map_coverage, sender_only
 from coff.eval.heading import ap_by_relative_heading
 from coff.eval.ranges import range_summaries
 from coff.eval.records import (BINS, KINDS, SCENARIOS, EvalConfig, ExperimentRun, FrameRecord, by_scenario,
@@ -50,6 +50,8 @@ def summarize(run: ExperimentRun, cfg: EvalConfig, fusion_cfg: FusionConfig, con
         "channel": channel_summary(records, main, cfg, context),
         "by_relative_heading": {m: ap_by_relative_heading(records, m, cfg) for m in cooperative},
         "by_receiver_visibility": visibility_split(records, main, cfg),
+        "sender_map_coverage": {kind: sender_map_coverage([r for r in records if kind == "all" or r.kind == kind])
+                                for kind in SCENARIOS},
         "ego_receiver_visible": {"min_receiver_points": RECEIVER_MIN_POINTS,
                                  **by_scenario(receiver_visible(records), "ego", cfg)},
         "improvement_coff_over_fcooper_pct": improvement_block(methods),

@@ -11,6 +11,7 @@ from tqdm import tqdm
 from coff.data.datasets import add_dataset_arguments, dataset_from_args
 from coff.fusion.config import FusionConfig
 from coff.fusion.pipeline import METHOD_WEIGHTS, METHODS, CooperativeInference, trained_alignment
+from coff.model.runtime import add_backend_argument
 
 # The detections coff eval caches and computes AP over (EvalConfig.cache_score_threshold, kept equal by a test).
 CACHE_SCORE_THRESHOLD = 0.05
@@ -35,12 +36,13 @@ def add_commands(subparsers) -> None:
                    help="keep detections above this score (default: the one coff eval computes AP over)")
     add_dataset_arguments(p)
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    add_backend_argument(p)
     p.set_defaults(func=run_detect)
 
 
 def prediction_record(frame, detections, infos, method: str, model_id: str, grid, score_threshold: float) -> dict:
     """The JSON written per frame (documented in docs/fusion.md); ``coff eval --predictions`` reads it."""
-    from coff.eval.predictions import grid_record
+    from coff.fusion.prediction_file import grid_record
 
     return {"frame": {"scenario": frame.scenario, "timestamp": frame.timestamp,
                       "receiver": int(frame.receiver.cav_id)},
@@ -57,7 +59,7 @@ def run_detect(args) -> int:
     scenarios = [args.scenario] if args.scenario else dataset.scenarios()
     if args.scenario and args.scenario not in dataset.scenarios():
         raise ValueError(f"scenario {args.scenario!r} not in {args.data}/{args.split}: {dataset.scenarios()}")
-    infer = CooperativeInference.from_weights(weights, cfg, args.device, args.score_threshold)
+    infer = CooperativeInference.from_weights(weights, cfg, args.device, args.score_threshold, backend=args.backend)
     jobs = [(s, t) for s in scenarios for t in dataset.timestamps(s)]
     if not jobs:
         raise FileNotFoundError(f"no frames to detect in {dataset.split_dir}")

@@ -12,7 +12,7 @@ from coff.data.errors import DataError, build_dataclass
 S_MODES = ("relative", "mean_l2", "per_channel")
 X_SCOPES = ("sender", "cell")
 ALIGNMENTS = ("features", "points")
-RESAMPLING = ("bilinear", "nearest")
+RESAMPLING = ("bilinear", "nearest", "splat")  # coff.fusion.warp.warp_batch
 # The paper's X / Y constants, tuned on the paper's network and data: FusionConfig.paper().
 PAPER_CONSTANTS = {"t1": 0.15, "t2": 0.30, "c1": 1.2, "c2": 1.5, "x_max": 1.8, "y": 2.0}
 

@@ -205,16 +205,18 @@ class CooperativeInference:
 
     @classmethod
     def from_weights(cls, weights: str = "default", cfg: FusionConfig | None = None,
-                     device: str | None = None, score_threshold: float = 0.1) -> "CooperativeInference":
+                     device: str | None = None, score_threshold: float = 0.1,
+                     backend: str | None = None) -> "CooperativeInference":
         """Load ``coff.model.detector.load_detector(weights)`` and wrap it.
 
         Without ``cfg``, the alignment is the one the weights were trained with (their config's
-        ``fusion.align``) and every other constant the paper's.
+        ``fusion.align``) and every other constant the paper's.  ``backend``: the inference backend of
+        the dense parts (:func:`coff.model.runtime.accelerate`; default: the process default, eager torch).
         """
         device = resolve_device(device)
         if cfg is None:
             cfg = FusionConfig(align=trained_alignment(weights))
-        return cls(load_detector(weights, device=device), cfg, device, score_threshold)
+        return cls(load_detector(weights, device=device, backend=backend), cfg, device, score_threshold)
 
     def __call__(self, frame: CoopFrame, method: str = "coff") -> Detections:
         return detect_frame(self.detector, frame, method, self.cfg, self.score_threshold)

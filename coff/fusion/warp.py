@@ -92,7 +92,9 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
     """Warp B sender maps (B, C, H, W) with their B sender->receiver transforms.
 
     ``mode`` "bilinear" blends the four nearest sender cells; "nearest" copies one, so a sparse
-    map's non-zero values are moved, never smeared over empty neighbours.
+    map's non-zero values are moved, never smeared over empty neighbours; "splat" pushes every
+    sender cell forward into the receiver cell its centre lands in (max where two land together), so
+    each occupied cell arrives exactly once, at whole-cell positions, with no hole and no copy.
 
     Returns the warped maps (B, C, H, W), zero outside each overlap, and the overlap masks
     (B, H, W) bool, both on the maps' device.  Differentiable with respect to the maps.
@@ -104,6 +106,8 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
         raise ValueError(f"sender map is {H}x{W} but the grid's map is {grid.map_shape}")
     if len(transforms) != B:
         raise ValueError(f"{B} sender maps but {len(transforms)} transforms")
+    if mode == "splat":
+        return splat_batch(sender_maps, transforms, grid)
     Hp, Wp = _next_pow2(H), _next_pow2(W)
     sample, mask = _sampling_grid(transforms, grid, (Hp, Wp), sender_maps.device)
     padded = F.pad(sender_maps, (0, Wp - W, 0, Hp - H))  # (B, C, Hp, Wp), zeros beyond the range
@@ -113,6 +117,36 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
     # leak a fraction of the edge cell; masking keeps "outside the overlap" exactly zero.
     warped.mul_(mask[:, None].to(warped.dtype))  # in place: grid_sample's output is a fresh tensor
     return warped, mask
+
+
+def receiver_cells_of_sender(T_sender_to_receiver: np.ndarray, grid: BEVGrid) -> np.ndarray:
+    """(H*W,) int64: the receiver cell (flat row-major index) each sender cell centre lands in; -1 outside."""
+    yaw, tx, ty = bev_motion(T_sender_to_receiver)
+    x_s, y_s = grid.cell_centers()
+    c, s = np.cos(yaw), np.sin(yaw)
+    x_r, y_r = c * x_s - s * y_s + tx, s * x_s + c * y_s + ty
+    col = _snap(((x_r - grid.x_range[0]) / grid.map_cell).ravel() - 0.5) + 0.5
+    row = _snap(((y_r - grid.y_range[0]) / grid.map_cell).ravel() - 0.5) + 0.5
+    H, W = grid.map_shape
+    col, row = np.floor(col).astype(np.int64), np.floor(row).astype(np.int64)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    return np.where(inside, row * W + col, -1)
+
+
+def splat_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVGrid) -> tuple[Tensor, Tensor]:
+    """The "splat" warp of :func:`warp_batch`: (B, C, H, W) maps pushed forward cell by cell (max)."""
+    B, C, H, W = sender_maps.shape
+    warped = []
+    for b, T in enumerate(transforms):
+        target = torch.from_numpy(receiver_cells_of_sender(T, grid)).to(sender_maps.device)
+        moved = target >= 0
+        index = target[moved].expand(C, -1)  # (C, n) receiver cells of the sender cells that land inside
+        values = sender_maps[b].reshape(C, H * W)[:, moved]
+        # maps are >= 0 (ReLU), so the zero start loses nothing
+        warped.append(sender_maps.new_zeros(C, H * W).scatter_reduce(1, index, values, reduce="amax"))
+    mask = torch.from_numpy(coverage_masks(transforms, grid)).to(sender_maps.device)
+    out = torch.stack(warped).view(B, C, H, W)
+    return out * mask[:, None].to(out.dtype), mask  # cells outside the overlap stay exactly zero
 
 
 def warp_to_receiver(sender_map: Tensor, T_sender_to_receiver: np.ndarray, grid: BEVGrid,

@@ -1,7 +1,14 @@
-"""The bird's-eye-view grid shared by the voxeliser, the feature map, the warp and the wire."""
+"""The bird's-eye-view grid shared by the voxeliser, the feature map, the warp and the wire.
+
+Every vehicle perceives all around it: the default grid is centred on the sensor, x in
+[-70.4, 70.4] m, y in [-40, 40] m (as OPV2V, V2V4Real and OpenCOOD's configs).  The CoFF paper's
+range, KITTI's front crop x in [0, 70.4] m, stays as a named *evaluation region*
+(:data:`EVAL_REGIONS`): the ``paper`` protocol scores every method there.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Mapping
 
 import numpy as np
 
@@ -10,7 +17,7 @@ import numpy as np
 class BEVGrid:
     """A metric BEV range and cell size; ``stride`` is the backbone's downsampling of the map."""
 
-    x_range: tuple[float, float] = (0.0, 70.4)
+    x_range: tuple[float, float] = (-70.4, 70.4)
     y_range: tuple[float, float] = (-40.0, 40.0)
     z_range: tuple[float, float] = (-3.0, 1.0)
     cell: float = 0.4
@@ -60,3 +67,21 @@ class BEVGrid:
     def to_dict(self) -> dict:
         return {"x_range": list(self.x_range), "y_range": list(self.y_range),
                 "z_range": list(self.z_range), "cell": self.cell, "stride": self.stride}
+
+
+# Named evaluation regions in the receiver's frame: "grid" is the receiver's whole grid; "paper" is the
+# CoFF paper's KITTI front crop (its VoxelNet range).  A region only restricts what is scored (the
+# counted GT and the detections); the network still runs on its own grid.
+PAPER_REGION = {"x_range": (0.0, 70.4), "y_range": (-40.0, 40.0)}
+EVAL_REGIONS: Mapping[str, Mapping[str, tuple[float, float]] | None] = {"grid": None, "paper": PAPER_REGION}
+
+
+def region_mask(xy: np.ndarray, region: str) -> np.ndarray:
+    """(N,) bool: the (N, >=2) receiver-frame points inside the named evaluation region."""
+    if region not in EVAL_REGIONS:
+        raise ValueError(f"unknown evaluation region {region!r}; choose from {tuple(EVAL_REGIONS)}")
+    bounds = EVAL_REGIONS[region]
+    if bounds is None or len(xy) == 0:
+        return np.ones(len(xy), dtype=bool)
+    (x0, x1), (y0, y1) = bounds["x_range"], bounds["y_range"]
+    return (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)

@@ -16,6 +16,7 @@ import yaml
 
 from coff.data.errors import DataError, build_dataclass
 from coff.geometry.grid import BEVGrid
+from coff.model.voxelize import POINT_AXES
 
 SPLITS = ("backbone", "extractor")
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
@@ -35,6 +36,9 @@ class ModelConfig:
     extractor_channels: int = 64  # split "extractor": width of the extractor's 3x3 convs
     extractor_layers: int = 1  # split "extractor": 3x3 convs after the strided one
     absolute_xy: bool = True  # pillar features carry the points' absolute x, y (PointPillars); False zeroes them
+    # the axes of the pillar features' x, y vectors: "sensor" (PointPillars) or "polar" (along and across each
+    # point's range direction: the features do not turn with the sensor, so a warped map reads as a turned one)
+    point_axes: str = "sensor"
     max_points_per_pillar: int = 32  # first-N points of a pillar in input order (deterministic)
     pfn_channels: int = 32
     block1_channels: int = 64  # stride-2 block at map resolution
@@ -71,6 +75,8 @@ class ModelConfig:
             raise ValueError("ModelConfig.anchor_size must be (l, w, h)")
         if not 0 < self.neg_iou <= self.pos_iou <= 1:
             raise ValueError("ModelConfig: need 0 < neg_iou <= pos_iou <= 1")
+        if self.point_axes not in POINT_AXES:
+            raise ValueError(f"ModelConfig.point_axes must be one of {POINT_AXES}, got {self.point_axes!r}")
         if self.split not in SPLITS:
             raise ValueError(f"ModelConfig.split must be one of {SPLITS}, got {self.split!r}")
         if self.wire_channels is not None and not 1 <= self.wire_channels <= self.channels:
@@ -144,6 +150,9 @@ class TrainConfig:
     # each sender's sensor frame turns by its own uniform angle in [-d, d] degrees (world and GT unchanged;
     # coff.data.augment.rotate_senders), so the RPN learns warped maps at every relative heading
     sender_rotation_deg: float = 0.0
+    # every agent's frame turns by one uniform angle in [-d, d] degrees (the world stays): 180 covers the
+    # whole ring of a 360-degree grid; 45 was the front crop's (a car turned behind the sensor leaves it)
+    rotation_deg: float = 180.0
     cache_gb: float = 0.0  # keep read frames in memory up to this many GB of points (0: read every time)
     # top-level detector modules kept as they are (weights and BatchNorm statistics), e.g. the extractor
     # (voxelizer, encoder, backbone) while a wire codec and the RPN learn
@@ -188,6 +197,8 @@ class TrainConfig:
         if not 0 <= self.sender_rotation_deg <= 180:  # also rejects NaN
             raise ValueError(f"TrainConfig.sender_rotation_deg must be in [0, 180] (0: off), "
                              f"got {self.sender_rotation_deg!r}")
+        if not 0 <= self.rotation_deg <= 180:  # also rejects NaN
+            raise ValueError(f"TrainConfig.rotation_deg must be in [0, 180], got {self.rotation_deg!r}")
         if not (math.isfinite(self.cache_gb) and self.cache_gb >= 0):
             raise ValueError(f"TrainConfig.cache_gb must be a finite number >= 0 (0: no cache), got {self.cache_gb!r}")
         if not (math.isfinite(self.ckpt_minutes) and self.ckpt_minutes >= 0):

@@ -6,6 +6,7 @@ Fusion happens between :meth:`CooperativeDetector.encode_batch` and
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import yaml
 from torch import Tensor, nn
 
 from coff.data.types import Detections
+from coff.geometry.grid import BEVGrid
 from coff.model.backbone import BEVBackbone, MultiScaleBlocks, PillarExtractor
 from coff.model.codec import ChannelCodec
 from coff.model.config import ModelConfig
@@ -36,7 +38,7 @@ class CooperativeDetector(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.voxelizer = PillarVoxelizer(cfg.grid, cfg.max_points_per_pillar, cfg.absolute_xy)
+        self.voxelizer = PillarVoxelizer(cfg.grid, cfg.max_points_per_pillar, cfg.absolute_xy, cfg.point_axes)
         self.encoder = PillarEncoder(cfg.grid, cfg.pfn_channels, cfg.bn_momentum)
         self.rpn: MultiScaleBlocks | None = None
         if cfg.split == "backbone":
@@ -130,17 +132,25 @@ def trained_fusion(path_or_name: str | Path) -> dict:
     return dict(doc.get("fusion") or {}) if isinstance(doc, dict) else {}
 
 
-def load_detector(path_or_name: str | Path = "default", device: str | torch.device = "cpu") -> CooperativeDetector:
+def load_detector(path_or_name: str | Path = "default", device: str | torch.device = "cpu",
+                  grid: BEVGrid | None = None, backend: str | None = None) -> CooperativeDetector:
     """Shipped weights by name (coff/weights/<name>.*, "default" = "fcooper") or a checkpoint; eval mode.
 
     The file is checked against the ``weights_sha256`` of its YAML (:mod:`coff.model.weights`).
+    ``grid`` runs the weights on another grid than the one they were trained on: convolutions do not
+    care about the canvas (the anchors follow the grid), but inputs outside the trained range may.
+    ``backend`` runs the dense parts for inference on ONNX Runtime or OpenVINO (:func:`coff.model.runtime.accelerate`;
+    default :func:`coff.model.runtime.default_backend`, eager torch unless a command set its ``--backend``).
     """
     weights, config = resolve_weights(path_or_name)
     if not weights.is_file():
         raise FileNotFoundError(f"detector weights not found: {weights} (from {path_or_name!r})")
     if not config.is_file():
         raise FileNotFoundError(f"detector config not found beside the weights: {config}")
-    detector = CooperativeDetector(ModelConfig.from_yaml(config))
+    cfg = ModelConfig.from_yaml(config)
+    detector = CooperativeDetector(cfg if grid is None else dataclasses.replace(cfg, grid=grid))
     load_tensors(detector, read_tensors(weights, config), config)
     detector.weights_version = weights_hash(weights)
-    return detector.to(device).eval()
+    from coff.model.runtime import accelerate
+
+    return accelerate(detector.to(device).eval(), backend)

@@ -14,6 +14,7 @@ from torch import Tensor
 from coff.geometry.grid import BEVGrid
 
 PILLAR_FEATURES = 9  # x, y, z, i, offsets to pillar mean (3), offsets to pillar centre (2)
+POINT_AXES = ("sensor", "polar")  # the axes the x, y features are written in (ModelConfig.point_axes)
 
 
 @dataclass
@@ -27,14 +28,29 @@ class Pillars:
     batch_size: int
 
 
+def _polar(xy: Tensor, *vectors: Tensor) -> tuple[Tensor, ...]:
+    """Each (P, 2) vector in the basis (r, t) of its point: r along the range direction, t 90 deg left of it."""
+    r = torch.linalg.vector_norm(xy, dim=1, keepdim=True).clamp_min(1e-6)
+    radial = xy / r
+    tangential = torch.stack([-radial[:, 1], radial[:, 0]], dim=1)
+    return tuple(torch.stack([(v * radial).sum(1), (v * tangential).sum(1)], dim=1) for v in vectors)
+
+
 class PillarVoxelizer:
     """Crop points to the grid range and decorate them as PointPillars does."""
 
-    def __init__(self, grid: BEVGrid, max_points_per_pillar: int = 32, absolute_xy: bool = True):
+    def __init__(self, grid: BEVGrid, max_points_per_pillar: int = 32, absolute_xy: bool = True,
+                 point_axes: str = "sensor"):
+        if point_axes not in POINT_AXES:
+            raise ValueError(f"point_axes must be one of {POINT_AXES}, got {point_axes!r}")
         self.grid = grid
         self.max_points = int(max_points_per_pillar)
         # False: x, y enter only as offsets, so a pillar's features do not say where the sensor was.
         self.absolute_xy = absolute_xy
+        # "polar": every xy vector (position, offsets) is written along the point's own range direction and
+        # across it, so the features do not depend on where the sensor's x axis points; a map the warp
+        # turns then carries what a sensor turned the same way would have encoded (up to the pillars)
+        self.point_axes = point_axes
 
     def __call__(self, points_list: list[Tensor]) -> Pillars:
         """``points_list``: B tensors (N_b, 4) in the sensor frame, all on one device."""
@@ -72,12 +88,18 @@ class PillarVoxelizer:
         pillar_mean = xyz_sum / kept_counts  # (n_pillars, 3)
         centre_x = g.x_range[0] + (col.float() + 0.5) * g.cell
         centre_y = g.y_range[0] + (row.float() + 0.5) * g.cell
-        absolute = points if self.absolute_xy else torch.cat([torch.zeros_like(points[:, :2]), points[:, 2:]], dim=1)
+        to_mean = points[:, :3] - pillar_mean[pillar_of_point]
+        to_centre = torch.stack([points[:, 0] - centre_x, points[:, 1] - centre_y], dim=1)
+        position = points[:, :2]
+        if self.point_axes == "polar":
+            position, to_mean_xy, to_centre = _polar(points[:, :2], position, to_mean[:, :2], to_centre)
+            to_mean = torch.cat([to_mean_xy, to_mean[:, 2:]], dim=1)
+        if not self.absolute_xy:
+            position = torch.zeros_like(position)
         features = torch.cat([
-            absolute,                                            # x, y (or 0, 0), z, i
-            points[:, :3] - pillar_mean[pillar_of_point],        # offsets to the pillar mean
-            (points[:, 0] - centre_x).unsqueeze(1),              # offsets to the pillar centre
-            (points[:, 1] - centre_y).unsqueeze(1),
+            position, points[:, 2:4],                            # x, y (or range, 0; or 0, 0), z, i
+            to_mean,                                             # offsets to the pillar mean
+            to_centre,                                           # offsets to the pillar centre
         ], dim=1)  # (P, 9)
 
         occupied = torch.zeros(batch_size * g.ny * g.nx, dtype=torch.bool, device=device)

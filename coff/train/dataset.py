@@ -30,11 +30,12 @@ class Realism:
     gt_sampling: int = 0  # bank objects pasted per frame
     gt_bank_frames: int = 200  # training frames, evenly spaced, the bank is cut from
     sender_rotation_deg: float = 0.0  # each sender's frame turns by up to this (coff.data.augment.rotate_senders)
+    rotation_deg: float = 180.0  # the whole scene turns by up to this for every agent (180: the whole ring)
 
     @classmethod
     def of(cls, train_cfg) -> "Realism":
         return cls(train_cfg.point_drop, train_cfg.intensity_jitter, train_cfg.gt_sampling, train_cfg.gt_bank_frames,
-                   train_cfg.sender_rotation_deg)
+                   train_cfg.sender_rotation_deg, train_cfg.rotation_deg)
 
 
 class TrainFrames(torch.utils.data.Dataset):
@@ -80,7 +81,8 @@ class TrainFrames(torch.utils.data.Dataset):
         real, aug = self.realism, self._augment
         if real.gt_sampling > 0:
             frame = paste_objects(frame, rng, self.object_bank(), real.gt_sampling)
-        frame = aug.augment_frame(frame, rng)
+        turn = math.radians(real.rotation_deg)
+        frame = aug.augment_frame(frame, rng, rot_range=(-turn, turn))
         if real.sender_rotation_deg > 0:
             frame = aug.rotate_senders(frame, rng, real.sender_rotation_deg)
         if real.point_drop > 0:

@@ -7,6 +7,7 @@ import logging
 from coff.fusion.defence import DefenceConfig
 from coff.v2v.message import COMPRESSIONS, DEFAULT_COMPRESSION, ENCODINGS
 from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT
+from coff.model.runtime import add_backend_argument
 from coff.v2v.transport import DEFAULT_ENDPOINT, DEFAULT_KEY_TEMPLATE
 
 
@@ -85,6 +86,7 @@ def _common(p: argparse.ArgumentParser, default_listen: list[str], default_conne
     p.add_argument("--weights", default=None,
                    help="detector weights name or checkpoint (default: the shipped weights of --fusion)")
     p.add_argument("--device", default="cpu")
+    add_backend_argument(p)
     p.add_argument("--log-level", default="INFO")
 
 

@@ -21,12 +21,11 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
-if TYPE_CHECKING:  # transport.py builds a ShapedInbox, so no import back at run time
-    from coff.v2v.transport import Received
+from coff.v2v.received import Received
 
 # the `coff node receiver` flag of each field, so a bad value names what the user typed
 LINK_FLAGS = {"rate_mbps": "--link-mbps", "delay_ms": "--link-delay-ms", "loss": "--link-loss"}

@@ -22,12 +22,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from coff.eval.bandwidth import SIGNATURE_BYTES
 from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS
 from coff.fusion.warp import warp_batch
 from coff.geometry.grid import BEVGrid
 from coff.v2v.message import (COMPRESSIONS, DEFAULT_COMPRESSION, DEFAULT_ENCODING, ENCODINGS, MessageHeader,
                               decode_message, encode_message)
+from coff.v2v.wire_sizes import SIGNATURE_BYTES
 
 ALL_CELLS = "occupied"  # the header's ``cells`` of a message without selection
 # What the V2V nodes send by default (issue #20, docs/benchmarks.md "Message settings"): int8 values of the

@@ -11,11 +11,11 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass
 
 import zenoh
 
 from coff.v2v.link import LinkModel, ShapedInbox
+from coff.v2v.received import Received
 
 log = logging.getLogger("coff.v2v.transport")
 
@@ -52,15 +52,6 @@ def zenoh_config(listen: list[str], connect: list[str], allow_remote: bool = Fal
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return conf
-
-
-@dataclass
-class Received:
-    """One sample as it came off the wire, stamped on arrival (wall clock, ns)."""
-
-    key: str
-    data: bytes
-    recv_ns: int
 
 
 class Liveliness:

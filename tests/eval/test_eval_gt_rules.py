@@ -15,7 +15,7 @@ from coff.eval.records import EvalConfig, FrameRecord, evaluate_records
 from coff.geometry.camera import CameraView
 from coff.geometry.grid import BEVGrid
 
-GRID = BEVGrid()  # x [0, 70.4], y [-40, 40], z [-3, 1]
+GRID = BEVGrid(x_range=(0.0, 70.4))  # x [0, 70.4], y [-40, 40], z [-3, 1]
 # KITTI-like camera looking along LiDAR +x: u = 621 - 700 y / x, v = 187.5 - 700 z / x, depth = x.
 PROJECTION = np.array([[621.0, -700.0, 0.0, 0.0], [187.5, 0.0, -700.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
 

@@ -11,7 +11,7 @@ from coff.fusion.warp import sender_pixel_coords, warp_batch, warp_to_receiver
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import transform_points
 
-FRONT = BEVGrid()  # x in [0, 70.4], y in [-40, 40] -> map (100, 88), map cell 0.8 m
+FRONT = BEVGrid(x_range=(0.0, 70.4))  # the paper front crop: x in [0, 70.4], y in [-40, 40] -> map (100, 88), map cell 0.8 m
 AROUND = BEVGrid(x_range=(-40.0, 40.0), y_range=(-40.0, 40.0))  # 360° grid -> map (100, 100)
 
 
@@ -154,3 +154,55 @@ def test_bad_shapes_raise():
         warp_to_receiver(torch.zeros(2, 10, 10), motion(0, 0, 0), FRONT)
     with pytest.raises(ValueError):
         warp_batch(torch.zeros(2, 1, *FRONT.map_shape), [motion(0, 0, 0)], FRONT)
+
+
+@pytest.mark.parametrize("yaw, tx, ty", [(0.0, 1.6, -0.8), (math.pi / 2, 4.0, 2.4), (math.pi, -3.2, 0.0)])
+def test_splat_equals_the_exact_copy_of_whole_cell_motions(yaw, tx, ty):
+    torch.manual_seed(1)
+    maps = torch.rand(2, 3, *AROUND.map_shape) * (torch.rand(2, 1, *AROUND.map_shape) < 0.1)
+    T = [motion(yaw, tx, ty), motion(yaw, tx, ty)]
+    exact, mask = warp_batch(maps, T, AROUND, "nearest")
+    splat, splat_mask = warp_batch(maps, T, AROUND, "splat")
+    assert torch.equal(mask, splat_mask)
+    torch.testing.assert_close(splat, exact, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("yaw, tx, ty", [(0.3, 0.37, -1.1), (-2.0, 5.3, 7.9), (1.1, -12.2, 3.3)])
+def test_splat_moves_each_cell_to_the_cell_its_centre_lands_in(yaw, tx, ty):
+    rng = np.random.default_rng(3)
+    H, W = AROUND.map_shape
+    T = motion(yaw, tx, ty)
+    xs, ys = AROUND.cell_centers()
+    for _ in range(5):
+        row, col = int(rng.integers(H)), int(rng.integers(W))
+        one = torch.zeros(1, 1, H, W)
+        one[0, 0, row, col] = 2.5
+        warped, mask = warp_batch(one, [T], AROUND, "splat")
+        target = transform_points(np.array([[xs[row, col], ys[row, col], 0.0]]), T)[0]
+        nonzero = torch.nonzero(warped[0, 0]).tolist()
+        if not AROUND.contains(target[None, :2])[0]:
+            assert nonzero == []
+            continue
+        r = int(np.floor((target[1] - AROUND.y_range[0]) / AROUND.map_cell))
+        c = int(np.floor((target[0] - AROUND.x_range[0]) / AROUND.map_cell))
+        assert nonzero == ([[r, c]] if mask[0, r, c] else [])
+        if mask[0, r, c]:
+            assert warped[0, 0, r, c].item() == 2.5  # moved, never blended
+
+
+def test_splat_keeps_a_sparse_map_sharp_where_bilinear_smears_it():
+    torch.manual_seed(2)
+    maps = torch.rand(1, 4, *AROUND.map_shape) * (torch.rand(1, 1, *AROUND.map_shape) < 0.02)
+    T = [motion(0.4, 0.5, -0.3)]
+    occupied = lambda m: int((m.amax(dim=1) > 0).sum())
+    splat, _ = warp_batch(maps, T, AROUND, "splat")
+    bilinear, _ = warp_batch(maps, T, AROUND, "bilinear")
+    assert occupied(splat) <= occupied(maps) < occupied(bilinear)
+    assert set(splat[splat > 0].tolist()) <= set(maps[maps > 0].tolist())  # values arrive whole, never blended
+
+
+def test_splat_is_differentiable_with_respect_to_the_map():
+    maps = torch.rand(1, 2, *AROUND.map_shape, requires_grad=True)
+    warped, _ = warp_batch(maps, [motion(0.7, 3.0, 1.0)], AROUND, "splat")
+    warped.sum().backward()
+    assert maps.grad is not None and maps.grad.sum() > 0

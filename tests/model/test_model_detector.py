@@ -80,16 +80,16 @@ def test_encode_batch_matches_single_encode_in_eval():
     assert torch.allclose(batch, single, atol=1e-5)
 
 
-def test_default_grid_and_360_grid_shapes():
+def test_default_grid_is_360_and_the_front_crop_still_works():
     cfg, _ = load_config(DEFAULT_CONFIG_PATH)
-    assert cfg.grid.map_shape == (100, 88) and cfg.channels == 128
+    assert cfg.grid.map_shape == (100, 176) and cfg.channels == 128
     torch.manual_seed(0)
-    det = CooperativeDetector(cfg).eval()
+    front = ModelConfig(grid=BEVGrid((0.0, 70.4), (-40.0, 40.0), (-3.0, 1.0), 0.4, 2))
+    det = CooperativeDetector(front).eval()
     pts = torch.rand(2000, 4) * torch.tensor([70.0, 80.0, 3.0, 1.0]) + torch.tensor([0.0, -40.0, -2.5, 0.0])
     with torch.no_grad():
         assert det.encode(pts).shape == (128, 100, 88)
-    wide = ModelConfig(grid=BEVGrid((-70.4, 70.4), (-40.0, 40.0), (-3.0, 1.0), 0.4, 2), block1_layers=0,
-                       block2_layers=0)
+    wide = ModelConfig(grid=cfg.grid, block1_layers=0, block2_layers=0)
     det360 = CooperativeDetector(wide).eval()
     with torch.no_grad():
         bev = det360.encode(pts - torch.tensor([35.0, 0, 0, 0]))

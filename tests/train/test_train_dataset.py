@@ -12,7 +12,7 @@ def test_training_boxes_filter_by_grid_and_points():
     frame = synthetic_frame(boxes, [agent_pose(0, 0, 0), agent_pose(20, 0, np.pi)], rng)
     frame.gt.visibility[0] = np.array([50, 0, 50])  # receiver did not see box 1
     frame.gt.visibility[1] = np.array([10, 30, 0])
-    grid = BEVGrid()
+    grid = BEVGrid(x_range=(0.0, 70.4))  # the paper's front crop
     ego = training_boxes(frame, grid, "ego")
     coop = training_boxes(frame, grid, "fcooper")
     assert np.allclose(ego, boxes[:1], atol=1e-5)  # box 2 is outside the grid (x < 0)
@@ -43,3 +43,27 @@ def test_augmentation_depends_only_on_seed_epoch_index():
     assert not np.array_equal(a.receiver.points, c.receiver.points)
     plain = TrainFrames(frames, augment=False)[(1, 5)]
     assert plain is frames[1]
+
+
+def _turns(max_deg: float | None, n: int = 60) -> np.ndarray:
+    """|angle| (deg) the receiver's frame turned by under the dataset's flip / rotate / scale."""
+    from coff.geometry.transforms import yaw_of
+    from coff.train.dataset import Realism
+
+    frames = synthetic_frames(1, seed=2)
+    data = TrainFrames(frames, seed=0, augment=True)
+    if max_deg is not None:
+        data.realism = Realism(rotation_deg=max_deg)
+    out = []
+    for epoch in range(n):
+        pose = data[(0, epoch)].receiver.pose
+        flipped = np.linalg.det(pose[:2, :2] @ np.linalg.inv(frames[0].receiver.pose[:2, :2])) < 0
+        if not flipped:  # a flip mirrors the world: its yaw is not the turn alone
+            out.append(abs(np.degrees(yaw_of(np.linalg.inv(frames[0].receiver.pose) @ pose))))
+    return np.array(out)
+
+
+def test_rotation_covers_the_whole_ring_by_default_and_is_configurable():
+    whole = _turns(None)
+    assert whole.max() > 120  # the 360-degree grid: a car may turn to any side
+    assert _turns(45.0).max() <= 45.0 + 1e-6

@@ -1,0 +1,362 @@
+"""Export a detector's dense parts to ONNX, cache them, and run them with ONNX Runtime or OpenVINO.
+
+The public entry point is :func:`coff.model.runtime.accelerate`; this module holds the machinery.
+
+Parts (each a fixed-shape graph, the grid's, with a dynamic batch axis):
+
+* ``extractor``: ``detector.backbone(pseudo_image, occupied)``, everything after the pillar scatter,
+  occupancy mask included: (B, C_pfn, ny, nx) float32 + (B, ny, nx) bool -> (B, C, H, W);
+* ``compress`` / ``restore``: the wire codec (``ModelConfig.wire_channels``), (B, C, H, W) <-> (B, c, H, W);
+* ``head``: ``detector.head(fused)``, the RPN (split "extractor") and the anchor head:
+  (B, C, H, W) -> cls, reg, dir.
+
+The cache key of a graph hashes the part, the model config (grid included), the values of every
+tensor the graph bakes in (weights and BatchNorm statistics), the input shapes, torch's and the
+runtime's versions and the opset; the file name also carries ``detector.model_id``.  So a graph is
+reused by every process that loads the same weights on the same grid, and a changed weight file, a
+changed grid or weights changed in place (training, ``load_state_dict``) give a new export.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import threading
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from coff.model.head import HeadOutput
+
+log = logging.getLogger(__name__)
+
+FORMAT = 1  # bump when what is exported changes
+OPSET = 17
+
+
+def runtime_version(backend: str) -> str:
+    if backend == "onnxruntime":
+        import onnxruntime
+        return onnxruntime.__version__
+    if backend == "openvino":
+        import openvino
+        return openvino.get_version()
+    raise ValueError(f"not a runtime: {backend!r}")
+
+
+# ---------------------------------------------------------------------------------------------- parts
+class _Graph(nn.Module):
+    """What gets traced: the class implementation of a part (never the installed runtime callables)."""
+
+    def __init__(self, fn: Callable, *modules: nn.Module):
+        super().__init__()
+        self.fn = fn
+        self.parts = nn.ModuleList(m for m in modules if m is not None)
+
+    def forward(self, *inputs):
+        return self.fn(*inputs)
+
+
+@dataclass
+class Part:
+    """One exported part of a detector and its runner."""
+
+    name: str
+    modules: tuple[nn.Module, ...]  # whose tensors the graph bakes in
+    reference: Callable  # the eager torch implementation
+    inputs: tuple[tuple[tuple[int, ...], torch.dtype], ...]  # per input: shape without the batch, dtype
+    input_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    runner: object = None
+    fingerprint: tuple = ()
+    threads: int = 0
+    failed: bool = False
+    path: Path | None = None
+
+    def tensors(self) -> list[Tensor]:
+        return [t for m in self.modules for t in (*m.parameters(), *m.buffers())]
+
+    def current_fingerprint(self) -> tuple:
+        # _version counts in-place writes (optimiser steps, load_state_dict, BatchNorm statistics)
+        return tuple((id(t), t.data_ptr(), _version(t)) for t in self.tensors())
+
+
+def _version(t: Tensor) -> int:
+    try:
+        return t._version
+    except RuntimeError:  # an inference tensor (made under torch.inference_mode) has no version counter
+        return -1
+
+
+def _head_maps(det_cls, detector) -> Callable:
+    def maps(fused: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        out = det_cls.head(detector, fused)
+        return out.cls, out.reg, out.dir
+    return maps
+
+
+def _parts(detector) -> dict[str, Part]:
+    cfg = detector.cfg
+    grid = cfg.grid
+    ny, nx = grid.ny, grid.nx
+    H, W = grid.map_shape
+    C = cfg.channels
+    det_cls = type(detector)
+    head_modules = tuple(m for m in (detector.rpn, detector.anchor_head) if m is not None)
+    backbone = detector.backbone
+    parts = {
+        "extractor": Part("extractor", (backbone,), lambda p, o: type(backbone).forward(backbone, p, o),
+                          (((detector.encoder.out_channels, ny, nx), torch.float32), ((ny, nx), torch.bool)),
+                          ("pseudo_image", "occupied"), ("map",)),
+        "head": Part("head", head_modules, _head_maps(det_cls, detector),
+                     (((C, H, W), torch.float32),), ("fused",), ("cls", "reg", "dir")),
+    }
+    codec = detector.codec
+    if codec is not None:
+        codec_cls = type(codec)
+        c = codec.wire_channels
+        parts["compress"] = Part("compress", (codec,), lambda x: codec_cls.compress(codec, x),
+                                 (((C, H, W), torch.float32),), ("map",), ("code",))
+        parts["restore"] = Part("restore", (codec,), lambda x: codec_cls.restore(codec, x),
+                                (((c, H, W), torch.float32),), ("code",), ("map",))
+    return parts
+
+
+def part_key(detector, part: Part, backend: str) -> str:
+    """sha256 of everything the exported graph depends on."""
+    h = hashlib.sha256()
+    meta = {"format": FORMAT, "part": part.name, "opset": OPSET, "torch": str(torch.__version__), "backend": backend,
+            "backend_version": str(runtime_version(backend)), "config": detector.cfg.to_dict(),
+            "inputs": [[list(s), str(d)] for s, d in part.inputs]}
+    h.update(json.dumps(meta, sort_keys=True, default=str).encode())
+    for m in part.modules:
+        for name, t in m.state_dict().items():
+            t = t.detach().cpu().contiguous()
+            h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------- export
+def export_onnx(part: Part, path: Path) -> None:
+    """Trace ``part.reference`` (eval mode, batch 1, dynamic batch axis) to an ONNX file at ``path``."""
+    examples = tuple(torch.zeros((1, *shape), dtype=dtype) for shape, dtype in part.inputs)
+    graph = _Graph(part.reference, *part.modules).eval()
+    dynamic = {n: {0: "batch"} for n in (*part.input_names, *part.output_names)}
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the legacy exporter's deprecation and the tracer's shape notes
+        torch.onnx.export(graph, examples, str(path), dynamo=False, opset_version=OPSET, do_constant_folding=True,
+                          input_names=list(part.input_names), output_names=list(part.output_names),
+                          dynamic_axes=dynamic)
+
+
+def _atomic_target(path: Path, suffix: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
+    os.close(fd)
+    os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide a shared cache from other users
+    return Path(tmp)
+
+
+def build_artifact(part: Part, backend: str, path: Path) -> None:
+    """Export ``part`` for ``backend`` to ``path`` (.onnx for onnxruntime, OpenVINO IR .xml + .bin)."""
+    onnx_tmp = _atomic_target(path, ".onnx")
+    try:
+        export_onnx(part, onnx_tmp)
+        if backend == "onnxruntime":
+            os.replace(onnx_tmp, path)
+            return
+        import openvino as ov
+        model = ov.convert_model(str(onnx_tmp))
+        xml_tmp = _atomic_target(path, ".xml")
+        try:
+            ov.save_model(model, str(xml_tmp), compress_to_fp16=False)  # keep f32 weights
+            os.replace(xml_tmp.with_suffix(".bin"), path.with_suffix(".bin"))
+            os.replace(xml_tmp, path)  # the .xml last: its presence means the entry is complete
+        finally:
+            for f in (xml_tmp, xml_tmp.with_suffix(".bin")):
+                f.unlink(missing_ok=True)
+    finally:
+        onnx_tmp.unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------------------------------------- runners
+class OrtRunner:
+    def __init__(self, path: Path, threads: int, input_names, output_names):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3
+        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.input_names = list(input_names)
+
+    def __call__(self, arrays: list[np.ndarray]) -> list[np.ndarray]:
+        return self.session.run(None, dict(zip(self.input_names, arrays)))
+
+
+_ov_core = None
+
+
+class OvRunner:
+    def __init__(self, path: Path, threads: int, input_names, output_names):
+        import openvino as ov
+
+        global _ov_core
+        if _ov_core is None:
+            _ov_core = ov.Core()
+        config = {"INFERENCE_PRECISION_HINT": "f32",  # agree with torch (no bf16 / fp16 on CPUs that have them)
+                  "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
+        self.compiled = _ov_core.compile_model(_ov_core.read_model(str(path)), "CPU", config)
+        self.request = self.compiled.create_infer_request()
+        self.outputs = len(output_names)
+
+    def __call__(self, arrays: list[np.ndarray]) -> list[np.ndarray]:
+        self.request.infer(arrays)
+        # the request's output buffers are reused by the next call: copy them out
+        return [np.array(self.request.get_output_tensor(i).data, copy=True) for i in range(self.outputs)]
+
+
+RUNNERS = {"onnxruntime": OrtRunner, "openvino": OvRunner}
+SUFFIX = {"onnxruntime": ".onnx", "openvino": ".xml"}
+
+
+# ---------------------------------------------------------------------------------------------- accelerator
+def _warn(key: str, message: str) -> None:
+    warnings.warn(message, RuntimeWarning, stacklevel=4)
+
+
+class Accelerator:
+    """The runtime state installed on one detector by :func:`install`.
+
+    A copy or a pickle of the detector (``copy.deepcopy``, ``torch.save``) carries the backend and the
+    cache folder, not the sessions: the copy builds its own on its first call.
+    """
+
+    def __init__(self, detector: nn.Module, backend: str, cache: Path, warn: Callable[[str, str], None] = _warn):
+        self.detector, self.backend, self.cache, self.warn = detector, backend, cache, warn
+        self.parts: dict[str, Part] | None = None  # built on the first call (a copy's detector may be half-made)
+        self.exports: list[str] = []  # parts exported by this accelerator (tests)
+        self.loads: list[str] = []  # parts whose runner was built (from the cache or an export)
+        self.lock = threading.Lock()
+
+    def __getstate__(self) -> dict:
+        return {"detector": self.detector, "backend": self.backend, "cache": self.cache, "warn": self.warn}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(**state)
+
+    def eligible(self, part: Part, args: tuple) -> bool:
+        if part.failed or any(m.training for m in part.modules):
+            return False
+        if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
+            return False
+        if torch.is_grad_enabled() and (any(a.requires_grad for a in args)
+                                        or any(t.requires_grad for t in part.tensors())):
+            return False
+        if len(args) != len(part.inputs):
+            return False
+        for a, (shape, dtype) in zip(args, part.inputs):
+            if not isinstance(a, Tensor) or a.device.type != "cpu" or a.dtype != dtype or a.ndim != len(shape) + 1 \
+                    or tuple(a.shape[1:]) != shape or a.shape[0] < 1:
+                return False
+        return True
+
+    def runner(self, part: Part):
+        threads = torch.get_num_threads()
+        fingerprint = part.current_fingerprint()
+        if part.runner is not None and part.fingerprint == fingerprint and part.threads == threads:
+            return part.runner
+        model_id = getattr(self.detector, "model_id", "model")
+        H, W = self.detector.cfg.grid.map_shape
+        key = part_key(self.detector, part, self.backend)
+        path = self.cache / f"{part.name}-{model_id}-{H}x{W}-{key[:16]}{SUFFIX[self.backend]}"
+        if not path.is_file():
+            log.info("exporting the %s of %s for %s to %s", part.name, model_id, self.backend, path)
+            build_artifact(part, self.backend, path)
+            self.exports.append(part.name)
+        part.runner = RUNNERS[self.backend](path, threads, part.input_names, part.output_names)
+        part.fingerprint, part.threads, part.path = fingerprint, threads, path
+        self.loads.append(part.name)
+        return part.runner
+
+    def run(self, name: str, *args: Tensor) -> list[Tensor] | None:
+        """The part's outputs from the runtime, or None when eager torch must run it."""
+        if self.parts is None:
+            self.parts = _parts(self.detector)
+        part = self.parts.get(name)
+        if part is None or not self.eligible(part, args):
+            return None
+        with self.lock:
+            try:
+                runner = self.runner(part)
+            except Exception as err:  # an op the exporter or the runtime does not take, a read-only cache, ...
+                part.failed = True
+                self.warn(f"failed:{self.backend}:{name}", f"{self.backend} could not run the detector's {name} "
+                          f"({type(err).__name__}: {err}); it runs in eager torch")
+                return None
+            outputs = runner([a.detach().contiguous().numpy() for a in args])
+        return [torch.from_numpy(o) for o in outputs]
+
+
+class _Hooks:
+    """The callables installed on the detector: bound methods, so that a copy of the detector calls its own."""
+
+    def __init__(self, accelerator: Accelerator):
+        self.accelerator = accelerator
+
+    def head(self, fused: Tensor) -> HeadOutput:
+        detector = self.accelerator.detector
+        out = self.accelerator.run("head", fused)
+        return type(detector).head(detector, fused) if out is None else HeadOutput(*out)
+
+    def extractor(self, pseudo_image: Tensor, occupied: Tensor) -> Tensor:
+        backbone = self.accelerator.detector.backbone
+        out = self.accelerator.run("extractor", pseudo_image, occupied)
+        return type(backbone).forward(backbone, pseudo_image, occupied) if out is None else out[0]
+
+    def compress(self, fmap: Tensor) -> Tensor:
+        codec = self.accelerator.detector.codec
+        out = self.accelerator.run("compress", fmap)
+        return type(codec).compress(codec, fmap) if out is None else out[0]
+
+    def restore(self, code: Tensor) -> Tensor:
+        codec = self.accelerator.detector.codec
+        out = self.accelerator.run("restore", code)
+        return type(codec).restore(codec, code) if out is None else out[0]
+
+
+def install(detector, backend: str, cache: Path, warn: Callable[[str, str], None] | None = None) -> Accelerator:
+    """Install runtime-backed callables on ``detector`` (see :func:`coff.model.runtime.accelerate`).
+
+    ``warn(key, message)`` reports a part that falls back to torch (coff.model.runtime: once per key).
+    """
+    accelerator = Accelerator(detector, backend, cache, warn or _warn)
+    hooks = _Hooks(accelerator)
+    # instance attributes shadow the class's methods; state_dict, .to() and training are untouched
+    object.__setattr__(detector, "_coff_runtime", accelerator)
+    object.__setattr__(detector, "head", hooks.head)
+    object.__setattr__(detector.backbone, "forward", hooks.extractor)
+    if detector.codec is not None:
+        object.__setattr__(detector.codec, "compress", hooks.compress)
+        object.__setattr__(detector.codec, "restore", hooks.restore)
+    return accelerator
+
+
+def uninstall(detector) -> None:
+    """Remove what :func:`install` put on ``detector`` (eager torch everywhere again)."""
+    for owner, names in ((detector, ("_coff_runtime", "head")), (getattr(detector, "backbone", None), ("forward",)),
+                         (getattr(detector, "codec", None), ("compress", "restore"))):
+        if owner is not None:
+            for name in names:
+                owner.__dict__.pop(name, None)

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# The 360-degree retrain (docs/training.md): each method from its front-grid broadcast weights (ego_3500,
+# early_3500, <method>_c32), the same steps, data, order, schedule and seed, side by side (one torch
+# thread each).  The feature methods learn with the wire codec in the loop (coff/configs/retrain_360.yaml),
+# ego and early without one (retrain_360_nocodec.yaml).  POINT_AXES (sensor | polar, default: the
+# config's) overrides model.point_axes: the A/B of the sender-cell fix; the config each run used is
+# written beside it (RUNS/<run>.yaml) and into the run's config.yaml.
+# Resumable: rerun with the same arguments to continue.
+# usage: [METHODS="fcooper coff"] [POINT_AXES=polar] [SUFFIX=_polar] scripts/train_360.sh DATA RUNS_DIR STEPS
+set -euo pipefail
+DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}
+COFF=${COFF:-coff}
+mkdir -p "$RUNS"
+for method in ${METHODS:-fcooper coff}; do
+  case $method in
+    ego|early) init=${method}_3500; config=coff/configs/retrain_360_nocodec.yaml ;;
+    *) init=${method}_c32; config=coff/configs/retrain_360.yaml ;;
+  esac
+  name=${method}_360${SUFFIX:-}
+  used="$RUNS/$name.yaml"
+  if [ -n "${POINT_AXES:-}" ]; then
+    sed "s/^  point_axes: .*/  point_axes: $POINT_AXES/" "$config" > "$used"
+  else
+    cp "$config" "$used"
+  fi
+  again=()
+  [ -f "$RUNS/$name/state.pt" ] && again=(--resume)
+  $COFF train --data "$DATA" --fusion "$method" --config "$used" --init "$init" --out "$RUNS/$name" \
+    --steps "$STEPS" --threads 1 ${FRAME_CACHE:+--frame-cache "$FRAME_CACHE"} "${again[@]}" \
+    > "$RUNS/$name.log" 2>&1 &
+done
+wait

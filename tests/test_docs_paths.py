@@ -1,0 +1,46 @@
+"""No absolute machine path in the README or any doc: a reader's machine has none of ours.
+
+Data a documented command needs lives under a relative folder (``data/heldout``, ``report/``) made by
+a command shown beside it, so ``/work/...``, ``/tmp/...`` or ``/home/...`` in a doc is a command
+that runs only on the machine it was measured on.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted(ROOT.glob("CHANGELOG.md"))]
+# A path that starts at the root of a machine's file system, after the start of a line, a space,
+# a quote, a backtick, a parenthesis or an equals sign (so ``docs/data/x`` or a URL does not count).
+ABSOLUTE = re.compile(r"(^|[ `'\"(=])(/(?:work|tmp|home|root|mnt|opt|data|srv|var|scratch|Users)/\S*)")
+
+
+def absolute_paths(text: str) -> list[tuple[int, str]]:
+    """(1-based line, path) of every absolute machine path in ``text``."""
+    return [(number, match.group(2)) for number, line in enumerate(text.splitlines(), 1)
+            for match in ABSOLUTE.finditer(line)]
+
+
+@pytest.mark.parametrize("doc", DOCUMENTS, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_no_absolute_machine_path(doc: Path):
+    found = absolute_paths(doc.read_text())
+    where = doc.relative_to(ROOT).as_posix()
+    assert not found, "absolute machine paths (use a relative folder made by a command shown beside it):\n" + \
+        "\n".join(f"{where}:{line}: {path}" for line, path in found)
+
+
+def test_the_docs_are_read():
+    names = {p.relative_to(ROOT).as_posix() for p in DOCUMENTS}
+    assert {"README.md", "docs/benchmarks.md", "docs/results.md", "docs/usage.md"} <= names
+
+
+def test_the_pattern_finds_what_it_should():
+    text = ("run `coff eval --data /work/data/heldout`\n"
+            "/tmp/rx_data holds it\n"
+            "(see /home/me/x) and --out=/mnt/disk/y\n"
+            "relative data/heldout, docs/data/x.md, https://example.org/work/x and report/tmp/z are fine\n")
+    assert absolute_paths(text) == [(1, "/work/data/heldout`"), (2, "/tmp/rx_data"), (3, "/home/me/x)"),
+                                    (3, "/mnt/disk/y")]
