@@ -32,8 +32,10 @@ bench: $(STAMP)
 	$(BIN)/python bench/fusion.py --weights default
 	$(BIN)/python bench/v2v.py --data $(BENCH_DATA) --split test --frames 4
 	$(BIN)/python bench/encoding_ap.py --data $(BENCH_DATA) --split test
-	$(BIN)/python bench/split.py --weights backbone=fcooper_backbone extractor=fcooper --frames 6 --threads 2
-	$(BIN)/python bench/equivariance.py --weights maxout_features --frames 6 --pivot origin
+	$(BIN)/python bench/runtime.py --threads 2 --repeats 15
+	$(BIN)/python bench/receiver.py --data $(BENCH_DATA) --split test --threads 2
+	$(BIN)/python bench/sender_cells.py --data $(BENCH_DATA) --split test --frames 27 --threads 2
+	$(BIN)/python bench/equivariance.py --weights ego --frames 6 --pivot origin
 	$(BIN)/python bench/stats.py
 	$(BIN)/python bench/formats.py --senders 2
 

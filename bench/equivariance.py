@@ -152,7 +152,7 @@ def shift_x(metres: float) -> np.ndarray:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", default="maxout_features")
+    parser.add_argument("--weights", default="ego")
     parser.add_argument("--frames", type=int, default=6, help="receiver clouds (one scene each)")
     parser.add_argument("--mode", choices=("bilinear", "nearest"), default="bilinear")
     parser.add_argument("--pivot", choices=tuple(PIVOTS), default="centre",

@@ -145,10 +145,10 @@ def channel_from_args(args):
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", choices=PROTOCOLS, default="per-method",
-                   help="per-method: each method on weights trained with its own fusion (coff/weights/<method>); "
-                        "paper: one extractor (--weights) for every method; broadcast: each method on the weights "
-                        "a vehicle runs (the wire codec, 3,500 steps each), fed the V2V nodes' message unless "
-                        "--message says otherwise")
+                   help="per-method: each method on weights trained with its own fusion (coff/weights/<method>), "
+                        "fed the senders' whole maps; paper: one extractor (--weights) for every method, scored in "
+                        "the paper's front region; broadcast: the per-method weights fed the V2V nodes' message "
+                        "unless --message says otherwise")
     p.add_argument("--weights-dir", type=Path,
                    help="per-method / broadcast: folder holding <name>/ run folders or <name>.safetensors, named as "
                         "the protocol's weights (default: shipped)")

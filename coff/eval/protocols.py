@@ -2,10 +2,10 @@
 
 ``per-method`` (default): every method runs on weights trained with its own fusion in the loop,
 shipped as ``coff/weights/<method>.safetensors`` (late fusion runs on the ego weights: each agent
-detects alone).  ``broadcast``: the same, on the weights a vehicle really runs
-(:data:`coff.fusion.pipeline.BROADCAST_METHOD_WEIGHTS`: the wire codec, 3,500 steps for every method),
-and by default fed the V2V nodes' message (``coff.v2v.share.BROADCAST_MESSAGE``).  ``paper``: the
-CoFF paper's protocol, one extractor trained once (with maxout) and every fusion applied at inference.
+detects alone), fed the senders' whole maps.  ``broadcast``: the same weights
+(:data:`coff.fusion.pipeline.BROADCAST_METHOD_WEIGHTS`), fed by default the V2V nodes' message
+(``coff.v2v.share.BROADCAST_MESSAGE``).  ``paper``: the CoFF paper's protocol, one extractor trained
+once (with maxout) and every fusion applied at inference, scored in the paper's front region.
 Each detector runs with the sender alignment it was trained with (its config's ``fusion.align``)
 unless one is forced.  :func:`build_variants` lists the methods (:data:`coff.fusion.pipeline.METHODS`)
 and the studies' variants of CoFF.

@@ -207,10 +207,11 @@ def _img(figs: dict, name: str, out: Path, alt: str) -> str:
 
 PROTOCOL_TEXT = {
     "per-method": "every method runs on weights trained with its own fusion in the loop (late fusion on the "
-                  "ego weights)",
-    "paper": "one extractor, trained once, runs every method; fusion is applied at inference",
-    "broadcast": "every method runs on the weights a vehicle runs (the wire codec for the feature methods, "
-                 "3,500 steps for every method), fed the V2V nodes' message",
+                  "ego weights), fed the senders' whole maps",
+    "paper": "one extractor, trained once, runs every method; fusion is applied at inference; scored in the "
+             "paper's front region unless --region says otherwise",
+    "broadcast": "every method runs on the weights trained with its own fusion in the loop, fed the V2V nodes' "
+                 "message",
 }
 
 

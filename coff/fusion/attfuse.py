@@ -24,8 +24,23 @@ from coff.fusion.base import FeatureFusion, FusionInfo, check_fusion_inputs, ove
 
 
 def attention_fuse(receiver: Tensor, senders: Tensor, masks: Tensor) -> Tensor:
-    """(C, H, W) receiver, (K, C, H, W) senders, (K, H, W) bool masks -> (C, H, W) fused map."""
-    agents = torch.cat([receiver[None], senders], dim=0)  # (1 + K, C, H, W)
+    """(C, H, W) receiver, (K, C, H, W) senders, (K, H, W) bool masks -> (C, H, W) fused map.
+
+    Computed without stacking the agents into one (1 + K, C, H, W) tensor: the dot products of the
+    receiver and of the senders are reduced over the channels separately, and the weighted sum is
+    accumulated agent by agent in the order of a sum over the agents (starting from 0, so a zero is
+    never -0), which gives the stacked formula's map bit for bit (tests/fusion/test_fusion_fast.py).
+    """
+    if not torch.is_grad_enabled() or not (receiver.requires_grad or senders.requires_grad):
+        own = (receiver * receiver).sum(dim=0, keepdim=True)  # (1, H, W)
+        scores = torch.cat([own, (senders * receiver[None]).sum(dim=1)], dim=0) / math.sqrt(receiver.shape[0])
+        valid = torch.cat([torch.ones_like(masks[:1]), masks], dim=0)  # the receiver always attends to itself
+        weights = torch.softmax(scores.masked_fill(~valid, float("-inf")), dim=0)  # (1 + K, H, W)
+        fused = receiver * weights[0]
+        for k in range(senders.shape[0]):
+            fused.add_(senders[k] * weights[k + 1])
+        return fused.add_(0.0)  # -0 + 0 = +0, as the sum's zero start gives; every other value unchanged
+    agents = torch.cat([receiver[None], senders], dim=0)  # (1 + K, C, H, W); training keeps the plain graph
     scores = (agents * receiver[None]).sum(dim=1) / math.sqrt(receiver.shape[0])  # (1 + K, H, W)
     valid = torch.cat([torch.ones_like(masks[:1]), masks], dim=0)  # the receiver always attends to itself
     weights = torch.softmax(scores.masked_fill(~valid, float("-inf")), dim=0)  # (1 + K, H, W)

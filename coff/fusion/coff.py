@@ -36,10 +36,10 @@ def similarity(receiver: Tensor, sender: Tensor, mask: Tensor, s_mode: str) -> T
     if overlap_cells == 0:
         raise ValueError("similarity: empty overlap")
     cells = mask.reshape(-1).nonzero().squeeze(1)  # (A_o,) flat indices; index_select beats a 2-D bool index
-    diff = (receiver - sender).reshape(receiver.shape[0], -1).index_select(1, cells)  # (C, A_o)
+    f1 = receiver.reshape(receiver.shape[0], -1).index_select(1, cells)  # (C, A_o)
+    f2 = sender.reshape(sender.shape[0], -1).index_select(1, cells)
+    diff = f1 - f2  # (C, A_o): the overlap cells only, the same values as differencing the whole maps first
     if s_mode == "relative":
-        f1 = receiver.reshape(receiver.shape[0], -1).index_select(1, cells)
-        f2 = sender.reshape(sender.shape[0], -1).index_select(1, cells)
         return relative_per_cell(f1, f2, diff).mean().reshape(1)  # (1,) mean over every overlap cell
     if s_mode == "mean_l2":
         return diff.square().sum(dim=0).sqrt().mean().reshape(1)  # (1,); faster than a dim-0 vector_norm

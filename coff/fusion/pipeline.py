@@ -40,14 +40,14 @@ MAP_METHODS = ("ego", "fcooper", "coff_noenh", "coff", "attfuse")  # fuse alread
 TRAINABLE_METHODS = ("ego", "early", "fcooper", "coff_noenh", "coff", "attfuse")  # produce one fused map
 
 
-# Each method's shipped weights (coff/weights/<name>), trained with that fusion in the loop; late
-# fusion runs the ego detector on every agent.
+# Each method's shipped weights (coff/weights/<name>; docs/training.md), trained with that fusion in the loop
+# on the 360-degree grid; the feature methods carry the wire codec (a 1x1 128 -> 32 -> 128 code of every
+# sent map), so one file per method is what a vehicle runs.  Late fusion runs the ego detector on every
+# agent.  The per-method protocol feeds them the senders' whole maps (through the codec), the broadcast
+# protocol the V2V nodes' message.
 METHOD_WEIGHTS = {"ego": "ego", "late": "ego", "early": "early", "fcooper": "fcooper",
                   "coff_noenh": "coff_noenh", "coff": "coff", "attfuse": "attfuse"}
-# What a vehicle really runs (issues #19, #20; docs/training.md "The codec stage"): the feature methods
-# with the wire codec, ego and early through the same 600-step stage without one; 3,500 steps each.
-BROADCAST_METHOD_WEIGHTS = {"ego": "ego_3500", "late": "ego_3500", "early": "early_3500", "fcooper": "fcooper_c32",
-                            "coff_noenh": "coff_noenh_c32", "coff": "coff_c32", "attfuse": "attfuse_c32"}
+BROADCAST_METHOD_WEIGHTS = METHOD_WEIGHTS
 
 
 def trained_alignment(weights) -> str:

@@ -16,6 +16,8 @@ exact copy, while general motions are plain bilinear interpolation.
 """
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from typing import Sequence
 
 import numpy as np
@@ -62,8 +64,9 @@ def _snap(coord: np.ndarray) -> np.ndarray:
 
 def coverage_masks(transforms: Sequence[np.ndarray], grid: BEVGrid) -> np.ndarray:
     """(B, H, W) bool: receiver cells whose centre lies inside each sender's grid range."""
-    masks = [_inside(*sender_pixel_coords(T, grid), grid) for T in transforms]
-    return np.stack(masks) if masks else np.zeros((0, *grid.map_shape), dtype=bool)
+    if not len(transforms):
+        return np.zeros((0, *grid.map_shape), dtype=bool)
+    return _inside(*_pixel_coords_batch([bev_motion(T) for T in transforms], grid), grid)  # one batched pass
 
 
 def _inside(col: np.ndarray, row: np.ndarray, grid: BEVGrid) -> np.ndarray:
@@ -72,19 +75,96 @@ def _inside(col: np.ndarray, row: np.ndarray, grid: BEVGrid) -> np.ndarray:
     return (col >= -0.5) & (col < W - 0.5) & (row >= -0.5) & (row < H - 0.5)
 
 
+def _pixel_coords_batch(motions: Sequence[tuple[float, float, float]], grid: BEVGrid) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sender_pixel_coords` of B ground-plane motions at once: (col, row), each (B, H, W) float64.
+
+    The same float64 operations, element by element, as the per-transform function (cos and sin are
+    taken per motion on the scalar yaw, as there), so the result is bit-identical; only the (H, W)
+    array work is batched.
+    """
+    x_r, y_r = grid.cell_centers()  # (H, W)
+    yaw = [m[0] for m in motions]
+    c = np.array([np.cos(v) for v in yaw], dtype=np.float64)[:, None, None]  # (B, 1, 1)
+    s = np.array([np.sin(v) for v in yaw], dtype=np.float64)[:, None, None]
+    tx = np.array([m[1] for m in motions], dtype=np.float64)[:, None, None]
+    ty = np.array([m[2] for m in motions], dtype=np.float64)[:, None, None]
+    dx, dy = x_r - tx, y_r - ty  # (B, H, W)
+    x_s = c * dx + s * dy
+    y_s = -s * dx + c * dy
+    col = (x_s - grid.x_range[0]) / grid.map_cell - 0.5
+    row = (y_s - grid.y_range[0]) / grid.map_cell - 0.5
+    return _snap(col), _snap(row)
+
+
+# Sampling grids depend only on the ground-plane motion and the grid: an evaluation that runs several
+# methods on one frame, or a receiver whose senders stand still, computes each once.
+GRID_CACHE_SIZE = 64  # motions kept (each a (H, W, 2) float32 grid and a (H, W) mask: ~0.16 MB on the 360° grid)
+_grid_cache: "OrderedDict[tuple, tuple[Tensor, Tensor]]" = OrderedDict()
+_grid_cache_lock = threading.Lock()
+
+
 def _sampling_grid(transforms: Sequence[np.ndarray], grid: BEVGrid, padded_hw: tuple[int, int],
                    device) -> tuple[Tensor, Tensor]:
-    """Normalised grid_sample grids (B, H, W, 2) for a padded map, and overlap masks (B, H, W)."""
+    """Normalised grid_sample grids (B, H, W, 2) for a padded map, and overlap masks (B, H, W).
+
+    One batched float64 computation for the motions not in the cache (:data:`GRID_CACHE_SIZE`
+    entries, least recently used dropped); the result is the same as computing each alone.
+    """
     Hp, Wp = padded_hw
-    coords, masks = [], []
-    for T in transforms:
-        col, row = sender_pixel_coords(T, grid)
-        masks.append(_inside(col, row, grid))
+    motions = [bev_motion(T) for T in transforms]
+    keys = [(m, grid, Hp, Wp) for m in motions]
+    with _grid_cache_lock:
+        found = {k: _grid_cache[k] for k in keys if k in _grid_cache}
+        for k in found:
+            _grid_cache.move_to_end(k)
+    missing = list(dict.fromkeys(k for k in keys if k not in found))
+    if missing:
+        col, row = _pixel_coords_batch([k[0] for k in missing], grid)  # (M, H, W) each
+        inside = _inside(col, row, grid)
         # align_corners=False: pixel k of an n-wide input has its centre at (2k + 1) / n - 1.
-        coords.append(np.stack([(2 * col + 1) / Wp - 1, (2 * row + 1) / Hp - 1], axis=-1))
-    sample = torch.from_numpy(np.stack(coords)).to(device=device, dtype=torch.float32)
-    mask = torch.from_numpy(np.stack(masks)).to(device=device)
+        coords = torch.from_numpy(np.stack([(2 * col + 1) / Wp - 1, (2 * row + 1) / Hp - 1], axis=-1))
+        coords = coords.to(torch.float32)  # (M, H, W, 2), rounded once from float64 as before
+        computed = {k: (coords[i], torch.from_numpy(inside[i])) for i, k in enumerate(missing)}
+        found.update(computed)
+        with _grid_cache_lock:
+            for k, v in computed.items():
+                _grid_cache[k] = v
+                _grid_cache.move_to_end(k)
+            while len(_grid_cache) > GRID_CACHE_SIZE:
+                _grid_cache.popitem(last=False)
+    if not keys:
+        H, W = grid.map_shape
+        return (torch.zeros(0, H, W, 2, device=device), torch.zeros(0, H, W, dtype=torch.bool, device=device))
+    sample = torch.stack([found[k][0] for k in keys]).to(device)  # fresh tensors: the cache stays untouched
+    mask = torch.stack([found[k][1] for k in keys]).to(device)
     return sample, mask
+
+
+# The zero-padded copy of the sender maps is made in a buffer kept per thread, so the padding is not
+# allocated and zero-filled again on every call (a fresh ~50 MB tensor for three senders on the 360°
+# grid); only the maps' own cells are written, and the padding stays zero because nothing else ever
+# writes there.  The padded map is a view of that buffer whose row and plane strides are *not* powers
+# of two (PAD_SKEW spare rows and columns, never read): with power-of-two strides the four corners
+# grid_sample gathers fall into the same cache sets, and the sampling ran 2-3x slower on a CPU.  The
+# sizes, hence the coordinates and the result, are those of the power-of-two map.
+PAD_SKEW = (1, 16)  # spare rows, spare columns (16 floats: rows stay 64-byte aligned)
+_pad_buffers = threading.local()
+
+
+def _padded(sender_maps: Tensor, Hp: int, Wp: int) -> Tensor:
+    """(B, C, H, W) -> (B, C, Hp, Wp), zeros beyond the map; equal to ``F.pad`` of the maps."""
+    B, C, H, W = sender_maps.shape
+    if sender_maps.requires_grad or sender_maps.device.type != "cpu":
+        return F.pad(sender_maps, (0, Wp - W, 0, Hp - H))  # autograd (and other devices) take the plain path
+    key = (C, Hp, Wp, sender_maps.dtype)
+    buffer = getattr(_pad_buffers, "buffer", None)
+    if buffer is None or getattr(_pad_buffers, "key", None) != key or buffer.shape[0] < B:
+        with torch.inference_mode(False):  # a normal tensor, usable inside and outside inference mode
+            buffer = torch.zeros(max(B, 1), C, Hp + PAD_SKEW[0], Wp + PAD_SKEW[1], dtype=sender_maps.dtype)
+        _pad_buffers.buffer, _pad_buffers.key = buffer, key
+    padded = buffer[:B, :, :Hp, :Wp]  # (B, C, Hp, Wp) with skewed strides
+    padded[:, :, :H, :W] = sender_maps
+    return padded
 
 
 def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVGrid,
@@ -110,7 +190,7 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
         return splat_batch(sender_maps, transforms, grid)
     Hp, Wp = _next_pow2(H), _next_pow2(W)
     sample, mask = _sampling_grid(transforms, grid, (Hp, Wp), sender_maps.device)
-    padded = F.pad(sender_maps, (0, Wp - W, 0, Hp - H))  # (B, C, Hp, Wp), zeros beyond the range
+    padded = _padded(sender_maps, Hp, Wp)  # (B, C, Hp, Wp), zeros beyond the range
     warped = F.grid_sample(padded, sample.to(sender_maps.dtype), mode=mode,
                            padding_mode="zeros", align_corners=False)  # (B, C, H, W)
     # Cells outside the overlap only see zero padding, but bilinear blending at the border may

@@ -253,9 +253,12 @@ def _has_area_torch(boxes: torch.Tensor) -> torch.Tensor:
 
 def bev_may_overlap_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(N, M) mask of pairs whose footprints' bounding boxes touch; all other pairs have IoU 0."""
-    reach = _half_extents_torch(a)[:, None] + _half_extents_torch(b)[None]  # (N, M, 2)
-    gap = (a[:, None, :2] - b[None, :, :2]).abs()
-    return (gap <= reach).all(dim=-1) & _has_area_torch(a)[:, None] & _has_area_torch(b)[None, :]
+    half_a, half_b = _half_extents_torch(a), _half_extents_torch(b)  # (N, 2), (M, 2)
+    # x and y compared as two (N, M) planes: the same comparisons as one (N, M, 2) test, without the
+    # slow reduction over a last axis of 2 (most of a 1000-candidate NMS on a CPU)
+    touching = (a[:, None, 0] - b[None, :, 0]).abs() <= half_a[:, None, 0] + half_b[None, :, 0]
+    touching &= (a[:, None, 1] - b[None, :, 1]).abs() <= half_a[:, None, 1] + half_b[None, :, 1]
+    return touching & _has_area_torch(a)[:, None] & _has_area_torch(b)[None, :]
 
 
 def _paired_area_torch(a: torch.Tensor, b: torch.Tensor, chunk_pairs: int = CHUNK_PAIRS) -> torch.Tensor:

@@ -15,23 +15,40 @@ import numpy as np
 import torch
 
 from coff.geometry.boxes import check_boxes
-from coff.geometry.iou import bev_may_overlap, bev_may_overlap_torch, bev_iou_paired, bev_iou_paired_torch
+from coff.geometry.iou import (_half_extents_numpy, _half_extents_torch, _has_area_torch, bev_iou_paired,
+                               bev_iou_paired_torch)
 
 BLOCK = 256  # per block, one IoU call inside it and one against the rest: fewer, larger calls (bench/receiver.py)
 # (first indices, second indices) of ranked boxes -> bool "the pair overlaps above the threshold"
 OverlapFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# (rows, cols) ranked positions -> (len(rows), len(cols)) bool "the footprints' bounding boxes touch"
+TouchFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def _greedy_blocks(touching: np.ndarray, overlaps: OverlapFn, max_out: int | None) -> np.ndarray:
-    """Greedy NMS over ranked boxes given their (N, N) touching mask -> kept ranked positions."""
-    n = touching.shape[0]
+def _touch_fn(xy: np.ndarray, half: np.ndarray, has_area: np.ndarray) -> TouchFn:
+    """The touching test of :func:`coff.geometry.iou.bev_may_overlap` on the rows and columns asked for.
+
+    ``xy`` and ``half`` (N, 2) are the ranked centres and half extents, ``has_area`` (N,): the same
+    elementary operations (difference, abs, sum, compare) in the same dtype as the full (N, N) mask, so
+    each entry is the same; the greedy pass reads only the block x block and kept x later parts of it.
+    """
+    def touching(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        out = np.abs(xy[i, None, 0] - xy[None, j, 0]) <= half[i, None, 0] + half[None, j, 0]
+        out &= np.abs(xy[i, None, 1] - xy[None, j, 1]) <= half[i, None, 1] + half[None, j, 1]
+        return out & has_area[i, None] & has_area[None, j]
+
+    return touching
+
+
+def _greedy_blocks(n: int, touching: TouchFn, overlaps: OverlapFn, max_out: int | None) -> np.ndarray:
+    """Greedy NMS over ``n`` ranked boxes given their touching test -> kept ranked positions."""
     suppressed = np.zeros(n, dtype=bool)
     kept: list[int] = []
     for start in range(0, n, BLOCK):
         stop = min(start + BLOCK, n)
         alive = np.nonzero(~suppressed[start:stop])[0] + start
         # inside the block: which alive pairs (higher rank first) overlap
-        ii, jj = np.nonzero(np.triu(touching[np.ix_(alive, alive)], k=1))
+        ii, jj = np.nonzero(np.triu(touching(alive, alive), k=1))
         local = np.zeros((len(alive), len(alive)), dtype=bool)
         if len(ii):
             local[ii, jj] = overlaps(alive[ii], alive[jj])
@@ -47,7 +64,7 @@ def _greedy_blocks(touching: np.ndarray, overlaps: OverlapFn, max_out: int | Non
         kept.extend(block_kept)
         # the block's kept boxes suppress later boxes
         later = np.nonzero(~suppressed[stop:])[0] + stop
-        ki, lj = np.nonzero(touching[np.ix_(block_kept, later)])
+        ki, lj = np.nonzero(touching(np.asarray(block_kept, dtype=np.int64), later)) if len(later) else ((), ())
         if len(ki):
             hit = overlaps(np.asarray(block_kept)[ki], later[lj])
             suppressed[later[lj[hit]]] = True
@@ -69,7 +86,8 @@ def rotated_nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
     def overlaps(i: np.ndarray, j: np.ndarray) -> np.ndarray:
         return bev_iou_paired(ranked[i], ranked[j]) > iou_threshold
 
-    return order[_greedy_blocks(bev_may_overlap(ranked, ranked), overlaps, max_out)]
+    touching = _touch_fn(ranked[:, :2], _half_extents_numpy(ranked), ranked[:, 3] * ranked[:, 4] > 0)
+    return order[_greedy_blocks(len(ranked), touching, overlaps, max_out)]
 
 
 def rotated_nms_torch(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float,
@@ -88,5 +106,8 @@ def rotated_nms_torch(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: 
         return (bev_iou_paired_torch(ranked[i_t], ranked[j_t]) > iou_threshold).cpu().numpy()
 
     # IoUs run on the tensors' device; the sequential greedy bookkeeping stays on the CPU
-    kept = _greedy_blocks(bev_may_overlap_torch(ranked, ranked).cpu().numpy(), overlaps, max_out)
+    # the touching test as bev_may_overlap_torch computes it, on CPU copies of its per-box inputs
+    touching = _touch_fn(ranked[:, :2].cpu().numpy(), _half_extents_torch(ranked).cpu().numpy(),
+                         _has_area_torch(ranked).cpu().numpy())
+    kept = _greedy_blocks(len(ranked), touching, overlaps, max_out)
     return order[torch.from_numpy(kept).to(boxes.device)]

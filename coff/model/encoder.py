@@ -32,7 +32,7 @@ class PillarEncoder(nn.Module):
         # Points arrive grouped by pillar, so the max over a pillar is a segment reduction.
         pillar_features = torch.segment_reduce(x, "max", lengths=pillars.points_per_pillar)  # (n_pillars, C)
         canvas = torch.zeros(B * g.ny * g.nx, C, device=x.device, dtype=x.dtype)
-        canvas = canvas.index_put((pillars.pillar_cell,), pillar_features)  # (B*ny*nx, C)
+        canvas.index_put_((pillars.pillar_cell,), pillar_features)  # (B*ny*nx, C); in place: no second canvas
         # (B, ny, nx, C) viewed as (B, C, ny, nx) is channels_last memory: no copy, and the
         # CPU convolutions are fastest in that layout.
         return canvas.view(B, g.ny, g.nx, C).permute(0, 3, 1, 2)  # (B, C, ny, nx)

@@ -5,7 +5,7 @@ the pillar scatter, the wire codec's compress / restore, the RPN + anchor head) 
 set of weights and grid to ONNX, cached on disk, and run by ONNX Runtime or OpenVINO on the CPU::
 
     from coff.model.runtime import accelerate
-    det = accelerate(load_detector("fcooper_c32"), backend="auto")
+    det = accelerate(load_detector("fcooper"), backend="auto")
     with torch.no_grad():
         dets = det.decode(det.head(maps))   # the same boxes as eager torch
 

@@ -73,14 +73,15 @@ class PillarVoxelizer:
         flat = batch * (g.ny * g.nx) + row * g.nx + col
 
         order = torch.argsort(flat, stable=True)
-        points, flat, col, row = points[order], flat[order], col[order], row[order]
         pillar_cell, pillar_of_point, counts = torch.unique_consecutive(
-            flat, return_inverse=True, return_counts=True)
+            flat[order], return_inverse=True, return_counts=True)
         starts = torch.cumsum(counts, 0) - counts
-        rank_in_pillar = torch.arange(len(flat), device=device) - starts[pillar_of_point]
+        rank_in_pillar = torch.arange(len(order), device=device) - starts[pillar_of_point]
         keep = rank_in_pillar < self.max_points
-        points, flat, col, row, pillar_of_point = (
-            points[keep], flat[keep], col[keep], row[keep], pillar_of_point[keep])
+        # one gather per array of the kept points in pillar order (instead of sorting them all, then keeping)
+        kept_points = order[keep]
+        points, col, row, pillar_of_point = (
+            points[kept_points], col[kept_points], row[kept_points], pillar_of_point[keep])
 
         kept = counts.clamp(max=self.max_points)  # (n_pillars,)
         kept_counts = kept.unsqueeze(1).float()

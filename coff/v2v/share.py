@@ -128,8 +128,20 @@ def wire_shape(detector) -> tuple[int, int, int]:
 
 @torch.no_grad()
 def cell_scores(detector, fmap: Tensor) -> Tensor:
-    """(H, W): the sender's own head's car score of each cell (its best anchor)."""
-    return torch.sigmoid(detector.head(fmap[None]).cls[0]).amax(dim=0)
+    """(H, W): the sender's own head's car score of each cell (its best anchor).
+
+    In eager torch only the class convolution runs (after the RPN with split "extractor"): the box and
+    direction maps are never read here, and the class map is the same as the full head's.  An installed
+    inference runtime runs its exported head graph whole.
+    """
+    from coff.model.runtime import backend_of
+
+    if backend_of(detector) == "torch" and "head" not in vars(detector):  # the class's own head: take its cls part
+        x = fmap[None] if detector.rpn is None else detector.rpn(fmap[None])
+        logits = detector.anchor_head.conv_cls(x)
+    else:
+        logits = detector.head(fmap[None]).cls
+    return torch.sigmoid(logits[0]).amax(dim=0)
 
 
 def dilated(cells: Tensor, margin: int) -> Tensor:
