@@ -154,7 +154,7 @@ def table(rows: list[dict]) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", default="fcooper_c32", help="shipped weights name or checkpoint")
+    parser.add_argument("--weights", default="fcooper", help="shipped weights name or checkpoint")
     parser.add_argument("--grids", nargs="+", choices=("front", "360"), default=["front", "360"],
                         help="front: the weights' own grid; 360: x in [-70.4, 70.4], y in [-40, 40]")
     parser.add_argument("--parts", nargs="+", choices=("RPN+head", "extractor", "codec"),

@@ -4,7 +4,7 @@
 
 A step is what `coff train` does for one batch of 2 frames: read the frames, augment them (GT sampling,
 flip/rotate/scale, point drop, intensity jitter), encode every agent, fuse (F-Cooper, sender maps
-warped: `align: features`), RPN + head, loss, backward, AdamW.  The model is coff/configs/unified.yaml
+warped: `align: features`), RPN + head, loss, backward, AdamW.  The model is coff/configs/retrain_360.yaml
 (the extractor split every shipped method uses).  Three ways of running it are timed:
 
 * **before** (the loop as it was): every step reads its frames from the dataset (YAML + PCD), one
@@ -29,7 +29,7 @@ import torch
 from torch.utils.data import Subset
 
 
-def build(data: str, split: str, frames: int, cache: bool, precision: str = "fp32"):
+def build(data: str, split: str, frames: int, cache: bool, precision: str = "fp32", grid: str = "360"):
     from coff.data.cache import cached
     from coff.data.opv2v import OPV2VDataset
     from coff.fusion.config import FusionConfig
@@ -38,7 +38,13 @@ def build(data: str, split: str, frames: int, cache: bool, precision: str = "fp3
     from coff.train.dataset import Realism, TrainFrames
     from coff.train.loop import FrameLoss
 
-    model_cfg, train_cfg = load_config("coff/configs/unified.yaml")
+    model_cfg, train_cfg = load_config("coff/configs/retrain_360.yaml")
+    if grid == "front":  # the paper's front crop, the grid every weights file had before the 360-degree one
+        import dataclasses
+
+        from coff.geometry.grid import BEVGrid
+
+        model_cfg = dataclasses.replace(model_cfg, grid=BEVGrid(x_range=(0.0, 70.4)))
     full = OPV2VDataset(data, split)
     subset = Subset(full, list(range(0, len(full), max(1, len(full) // frames)))[:frames])  # the same frames every way
     source = cached(subset, max_gb=4.0) if cache else subset
@@ -63,7 +69,7 @@ def one_step(dataset, objective, optimizer, k: int) -> None:
 def worker(args) -> dict:
     """Time ``args.steps`` steps after warming the cache (every frame read once) and one step."""
     torch.set_num_threads(args.threads)
-    dataset, objective, optimizer = build(args.data, args.split, args.frames, args.cache, args.precision)
+    dataset, objective, optimizer = build(args.data, args.split, args.frames, args.cache, args.precision, args.grid)
     if args.cache:
         for i in range(len(dataset)):
             dataset.frames[i]
@@ -99,9 +105,11 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def spawn(args, threads: int, cache: bool, copies: int, precision: str = "fp32") -> tuple[list[dict], float]:
+def spawn(args, threads: int, cache: bool, copies: int, precision: str = "fp32",
+          grid: str = "360") -> tuple[list[dict], float]:
     cmd = [sys.executable, __file__, "--worker", "--data", args.data, "--split", args.split, "--frames",
-           str(args.frames), "--steps", str(args.steps), "--threads", str(threads), "--precision", precision]
+           str(args.frames), "--steps", str(args.steps), "--threads", str(threads), "--precision", precision,
+           "--grid", grid]
     cmd += ["--cache"] if cache else []
     start = time.perf_counter()
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True) for _ in range(copies)]
@@ -118,6 +126,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cache", action="store_true")
     parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
+    parser.add_argument("--grid", choices=("360", "front"), default="360",
+                        help="the grid every row runs on (a last row runs the other one, side by side too)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -128,6 +138,8 @@ def main() -> None:
     pair, _ = spawn(args, threads=1, cache=True, copies=2)
     alone_bf16, _ = spawn(args, threads=1, cache=True, copies=1, precision="bf16")
     pair_bf16, _ = spawn(args, threads=1, cache=True, copies=2, precision="bf16")
+    other = "front" if args.grid == "360" else "360"
+    pair_other, _ = spawn(args, threads=1, cache=True, copies=2, grid=other)
     flops = step_flops(args)
     peak1, peak2 = matmul_peak(1), matmul_peak(2)
     rows = [("before: read every step, 1 run x 2 threads", before[0]["ms_per_step"], 1, peak2),
@@ -135,7 +147,9 @@ def main() -> None:
             # side by side, per sample of the machine: both runs' samples over the slower run's time
             ("cached, 2 runs x 1 thread side by side", max(r["ms_per_step"] for r in pair), 2, peak2),
             ("cached, bf16, 1 run x 1 thread", alone_bf16[0]["ms_per_step"], 1, peak1),
-            ("cached, bf16, 2 runs x 1 thread side by side", max(r["ms_per_step"] for r in pair_bf16), 2, peak2)]
+            ("cached, bf16, 2 runs x 1 thread side by side", max(r["ms_per_step"] for r in pair_bf16), 2, peak2),
+            (f"cached, 2 runs x 1 thread side by side, {other} grid", max(r["ms_per_step"] for r in pair_other), 2,
+             None)]  # another grid, other FLOPs: no share of the peak
     base = rows[0][1] / 2
     print(f"step: batch 2 frames, F-Cooper, align features, extractor split; {flops / 1e9:.1f} GFLOP per step; "
           f"fp32 matmul peak {peak1:.0f} GFLOP/s (1 thread), {peak2:.0f} GFLOP/s (2 threads)")
@@ -144,8 +158,8 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for name, ms_step, runs, peak in rows:
         per_sample = ms_step / 2 / runs
-        achieved = runs * flops / (ms_step / 1e3) / 1e9
-        print(f"| {name} | {ms_step:.0f} | {per_sample:.0f} | {base / per_sample:.2f}x | {achieved / peak:.0%} |")
+        share = "–" if peak is None else f"{runs * flops / (ms_step / 1e3) / 1e9 / peak:.0%}"
+        print(f"| {name} | {ms_step:.0f} | {per_sample:.0f} | {base / per_sample:.2f}x | {share} |")
 
 
 if __name__ == "__main__":

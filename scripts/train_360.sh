@@ -5,17 +5,23 @@
 # ego and early without one (retrain_360_nocodec.yaml).  POINT_AXES (sensor | polar, default: the
 # config's) overrides model.point_axes: the A/B of the sender-cell fix; the config each run used is
 # written beside it (RUNS/<run>.yaml) and into the run's config.yaml.
+# The ablations that no clone carries are retrained with the same script from the shipped weights:
+#   INIT=shipped ALIGN=points SUFFIX=_points METHODS="fcooper coff" (the align: points twins),
+#   INIT=shipped POINT_AXES=polar SUFFIX=_polar (polar pillar features), from fcooper / coff.
 # Resumable: rerun with the same arguments to continue.
-# usage: [METHODS="fcooper coff"] [POINT_AXES=polar] [SUFFIX=_polar] scripts/train_360.sh DATA RUNS_DIR STEPS
+# usage: [METHODS="fcooper coff"] [POINT_AXES=polar] [ALIGN=points] [INIT=shipped] [SUFFIX=_polar]
+#        scripts/train_360.sh DATA RUNS_DIR STEPS
 set -euo pipefail
 DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}
 COFF=${COFF:-coff}
 mkdir -p "$RUNS"
+pids=()
 for method in ${METHODS:-fcooper coff}; do
   case $method in
     ego|early) init=${method}_3500; config=coff/configs/retrain_360_nocodec.yaml ;;
     *) init=${method}_c32; config=coff/configs/retrain_360.yaml ;;
   esac
+  [ "${INIT:-}" = shipped ] && init=$method   # the shipped 360-degree weights of this method
   name=${method}_360${SUFFIX:-}
   used="$RUNS/$name.yaml"
   if [ -n "${POINT_AXES:-}" ]; then
@@ -26,7 +32,12 @@ for method in ${METHODS:-fcooper coff}; do
   again=()
   [ -f "$RUNS/$name/state.pt" ] && again=(--resume)
   $COFF train --data "$DATA" --fusion "$method" --config "$used" --init "$init" --out "$RUNS/$name" \
+    ${ALIGN:+--align "$ALIGN"} \
     --steps "$STEPS" --threads 1 ${FRAME_CACHE:+--frame-cache "$FRAME_CACHE"} "${again[@]}" \
     > "$RUNS/$name.log" 2>&1 &
+  pids+=($!)
 done
-wait
+status=0
+for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+[ $status = 0 ] || echo "a run failed: see $RUNS/*.log" >&2
+exit $status

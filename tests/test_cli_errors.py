@@ -79,7 +79,7 @@ def test_empty_or_truncated_weights(work, capsys, damage):
 
 
 def test_weights_with_another_models_yaml(work, capsys):
-    weights = _weights(work, "ego", yaml_from="fcooper_backbone")  # another checksum and another model
+    weights = _weights(work, "ego", yaml_from="fcooper")  # another checksum and another model (a wire codec)
     fails_cleanly(_detect(work, weights), "weights_sha256", capsys, work)
     yaml_path = weights.with_suffix(".yaml")  # without the checksum the shapes give it away
     yaml_path.write_text("\n".join(line for line in yaml_path.read_text().splitlines()

@@ -1,7 +1,7 @@
 # The 360-degree retrain (docs/training.md): every method from its broadcast weights of the front grid
 # (ego_3500, early_3500, <method>_c32), on a grid centred on the sensor, x in [-70.4, 70.4] m, with the
 # rotation augmentation over the whole ring; the whole network learns (the wire codec in the loop).
-# model.point_axes is the sender-cell fix under test (sensor | polar; scripts/train_360.sh POINT_AXES=).
+# model.point_axes: sensor, the A/B winner (polar lost: docs/training.md; scripts/train_360.sh POINT_AXES=polar).
 model:
   grid:
     x_range:

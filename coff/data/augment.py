@@ -147,9 +147,13 @@ def rotate_senders(frame: CoopFrame, rng: np.random.Generator, max_deg: float) -
 
 
 def augment_frame(frame: CoopFrame, rng: np.random.Generator, flip_prob: float = 0.5,
-                  rot_range: tuple[float, float] = (-math.pi / 4, math.pi / 4),
+                  rot_range: tuple[float, float] = (-math.pi, math.pi),
                   scale_range: tuple[float, float] = (0.95, 1.05)) -> CoopFrame:
-    """Random flip, z-rotation and scaling, the same for all agents; returns a new frame."""
+    """Random flip, z-rotation and scaling, the same for all agents; returns a new frame.
+
+    The rotation covers the whole ring by default: a 360-degree grid sees a turned scene whole (the
+    front crop's +-45 degrees is ``rot_range=(-pi / 4, pi / 4)``).
+    """
     steps = [_flip()] if rng.random() < flip_prob else []
     steps += [_rotation(float(rng.uniform(*rot_range))), _scaling(float(rng.uniform(*scale_range)))]
     return _apply(frame, steps)

@@ -83,11 +83,11 @@ class Rejected(Exception):
 
 @dataclass(frozen=True)
 class Limits:
-    """Caps enforced before anything is allocated (defaults fit a 128x100x88 dense fp32 map)."""
+    """Caps enforced before anything is allocated (defaults fit a 128x100x176 dense fp32 map: the 360° grid)."""
 
-    max_message_bytes: int = 6 * 2**20
-    max_decompressed_bytes: int = 6 * 2**20
-    max_elements: int = 2**21  # C*H*W of the decoded tensor
+    max_message_bytes: int = 12 * 2**20
+    max_decompressed_bytes: int = 12 * 2**20
+    max_elements: int = 2**22  # C*H*W of the decoded tensor
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 model:
   grid:
     x_range:
-    - 0.0
+    - -70.4
     - 70.4
     y_range:
     - -40.0
@@ -15,6 +15,7 @@ model:
   extractor_channels: 64
   extractor_layers: 1
   absolute_xy: true
+  point_axes: sensor
   max_points_per_pillar: 32
   pfn_channels: 32
   block1_channels: 64
@@ -23,6 +24,7 @@ model:
   block2_layers: 2
   up_channels: 64
   channels: 128
+  wire_channels: 32
   bn_momentum: 0.1
   occupancy_dilation: 3
   anchor_size:
@@ -46,7 +48,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 400
+  steps: 300
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -56,7 +58,7 @@ train:
   augment: true
   min_points: 1
   max_senders: null
-  val_every: 100
+  val_every: 75
   val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
@@ -66,17 +68,24 @@ train:
   intensity_jitter: 0.2
   gt_sampling: 6
   gt_bank_frames: 200
+  sender_rotation_deg: 0.0
+  rotation_deg: 180.0
   cache_gb: 5.0
-  init: 'fcooper@5f870d0 (extractor split, align points: 1,500 steps from scratch on simulator v1 + 1,000 on simulator v2)'
-  total_steps: 2900
+  freeze: []
+  codec_pca_frames: 16
+  precision: fp32
+  init: coff_c32
+  total_steps: 3800
 fusion:
   s_mode: relative
   t1: 0.15
-  t2: 0.3
+  t2: 0.4851
   c1: 1.2
-  c2: 1.5
-  x_max: 1.8
-  y: 2.0
+  c2: 1.2
+  x_max: 1.5
+  y: 2.5
+  x_scope: sender
+  x_window: 9
   align: features
   resample: bilinear
   max_senders: 3
@@ -84,4 +93,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff
-weights_sha256: edb061ca382b997aded3bd33ec759b79201d847fd8cbd2fb6ecb239a7ad918b0
+weights_sha256: 41c29ee2a522b5b6b0c922b8590ae3bf38ad727f53d99f41c4aa643d1de5ecb9

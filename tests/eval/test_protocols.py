@@ -70,11 +70,14 @@ def test_broadcast_runs_what_a_vehicle_runs_with_equal_budgets_and_the_nodes_mes
     assert context["protocol"] == "broadcast"
     assert {m: weights.key(m) for m in BROADCAST_METHOD_WEIGHTS} == BROADCAST_METHOD_WEIGHTS
     assert BROADCAST_WEIGHTS["ego"] == BROADCAST_METHOD_WEIGHTS["late"]  # the nodes' late fusion: the same ego
-    # the shipped files: one budget for every method, a codec exactly where a map is sent
+    # the shipped files: one budget for every method, a codec exactly where a map is sent, the 360-degree grid
+    budgets = set()
     for method, name in BROADCAST_METHOD_WEIGHTS.items():
         cfg = yaml.safe_load(resolve_weights(name)[1].read_text())
-        assert cfg["train"]["total_steps"] == 3500, name
+        budgets.add(cfg["train"]["total_steps"])
+        assert cfg["model"]["grid"]["x_range"] == [-70.4, 70.4], name
         assert bool(cfg["model"].get("wire_channels")) == (method not in ("ego", "late", "early")), name
+    assert len(budgets) == 1
     args = argparse.Namespace(min_points=1, protocol="broadcast", message="", link_mbps=None, link_delay_ms=0.0,
                               link_loss=0.0, link_budget_ms=60.0)
     assert _configs(args)[1].message == _configs(argparse.Namespace(**{**vars(args), "message": BROADCAST_MESSAGE,

@@ -1,48 +1,37 @@
-"""Rotation self-consistency of the shared BEV map, with the shipped default weights.
+"""Rotation self-consistency of the shared BEV map, with the shipped 360-degree weights.
 
-One seeded simulated cloud (parking, hdl64, seed 2024, scene ``SCENE``, split test, the clean world
-of simulator v2: maxout_features was trained on simulator v1's clean boxes) is expressed in a
-frame turned by theta about a pivot, encoded there and brought back two ways: the *map path*
-(``warp_to_receiver`` with the turned->original transform, then head + decode: what feature-level
-fusion does) and the *boxes path* (decode in the turned frame, then move the boxes: what late
-fusion does).  Both are compared with the boxes of the unturned encoding.  A reference box is an
-unturned box with score >= 0.5 whose centre is within 30 m of the pivot and 2 m inside the grid in
-both frames; it is *matched* when a box of the path (any decoded score >= 0.05) has BEV IoU >= 0.5
-with it (greedy one-to-one).  ``bench/equivariance.py`` runs the same comparison over more clouds
-(docs/benchmarks.md, "Rotation self-consistency").
+One seeded simulated cloud (parking, hdl64, seed 2024, scene ``SCENE``, split test, the clean world)
+is expressed in a frame turned by theta about the sensor origin, encoded there and brought back two
+ways: the *map path* (``warp_to_receiver`` with the turned->original transform, then head + decode:
+what feature-level fusion does) and the *boxes path* (decode in the turned frame, then move the
+boxes: what late fusion does).  Both are compared with the boxes of the unturned encoding.  A
+reference box is an unturned box with score >= 0.5 whose centre is within 30 m of the pivot and 2 m
+inside the grid in both frames; it is *matched* when a box of the path (any decoded score >= 0.05)
+has BEV IoU >= 0.5 with it (greedy one-to-one).  ``bench/equivariance.py`` runs the same comparison
+over more clouds (docs/benchmarks.md, "Rotation self-consistency").
 
-Pivot: the sensor origin (0, 0) for the quarter turns.  It is a corner of the 0.4 m pillar grid
-and of the 0.8 m map grid, so a +-90 degree turn maps every pillar onto a pillar with exactly the
-same points (asserted below) and every map cell onto a map cell (the warp is an exact copy,
-bilinear == nearest); the sensor also stays where the detector was trained to see it.  A half
-turn has no common region about the origin (the grid only looks forward), so 180 degrees is
-turned about the grid centre (35.2, 0), also a pillar and map-cell corner.
+The grid is centred on the sensor (x in [-70.4, 70.4], y in [-40, 40]) and the origin is a corner of
+the 0.4 m pillar grid and of the 0.8 m map grid, so a quarter or a half turn about it maps every
+pillar onto a pillar with exactly the same points (asserted below) and every map cell onto a map
+cell (the warp is an exact copy, bilinear == nearest).
 
-Tolerances (measured values on this cloud in brackets; "12 clouds" = the 12 first clouds of
-``bench/equivariance.sample_clouds``):
+Tolerances (measured on this cloud / on scene 5, in brackets):
 
-(a) theta = 0 (identity): boxes within 1e-4 m / rad, scores within 1e-5, same count, both paths;
-    the warped map equals the map bit for bit.
-(b) boxes path, +-90 degrees about the origin: matched >= 60 % of the reference boxes (simulator v2:
-    7 of 11 = 64 % at -90 degrees on scene 2, the first scene with >= 8 reference boxes both ways;
-    simulator v1's scene 5: 94 %, 91 %; 62-100 % over its 12 clouds; the other values in brackets
-    are v1's), mean centre error <= 0.40 m = half a map cell (0.22, 0.31 m; <= 0.34 m
-    over 12 clouds), mean |yaw error| mod 180 <= 10 degrees (6.9, 4.7), mean |score diff| <= 0.30
-    (0.23, 0.15).  Not tighter, because what is left is not discretisation (pillar contents are
-    identical) but the network's own lack of rotation equivariance: the pillar net sees absolute
-    x, y and offset vectors that turn with the frame, and the 3x3 kernels are learned.  For scale:
-    a pure 8 m (10 map cell) shift gives a mean centre error of 0.06 m on 6 clouds.
-    180 degrees about the grid centre is NOT consistent even on the boxes path: the sensor moves
-    to (70.4, 0) and looks backwards, a view the detector never trained on (it saw the sensor at
-    the origin, turned +-45 degrees): matched 2 / 28 here, 16 % over 6 clouds.  The test pins that
-    at <= 25 %; if it fails because more boxes match, the detector became viewpoint-invariant:
-    good news, update the bound and docs/benchmarks.md.
-(c) map path, the defect: at +-90 degrees about the origin the warped-back map matches at most 40 %
-    as many reference boxes as the boxes path, i.e. it loses >= 60 % of the matches (4 vs 15 and
-    0 vs 10 here; 60-100 % lost over 12 clouds).  The warp itself is exact there, so the loss is
-    the channels still describing headings and offsets in the turned frame (the 1x1 head reads a
-    car turned by 90 degrees as one on the other anchor).  Control: for the 8 m shift the map path
-    matches exactly as many boxes as the boxes path, and >= 90 % of the reference (26 / 27).
+(a) theta = 0: boxes within 1e-4 m / rad, scores within 1e-5, same count, both paths; the warped
+    map equals the map bit for bit.
+(b) boxes path of the single-vehicle weights (``ego``), +-90 and 180 degrees: matched >= 80 % of
+    the reference boxes (96, 89, 100 % / 93, 98, 100 %), mean centre error <= 0.40 m = half a map
+    cell (<= 0.28 m), mean |yaw error| mod 180 <= 10 degrees (<= 4.8), mean |score diff| <= 0.30
+    (<= 0.16).  Trained on the whole ring of rotations on a grid around the sensor, the detector
+    reads a turned scene as well as the original: the front grid's known failure (a half turn
+    matched 16 %) is gone.
+(c) map path of ``ego``, the defect: the warped-back map keeps at most 50 % of the boxes path's
+    matches (18 of 45 and 17 of 42 at +-90, 5 of 47 at 180 degrees; 18 / 15 / 3 on scene 5).  The
+    warp is exact there, so the loss is the channels still describing headings and offsets in the
+    turned frame.  Control: an 8 m shift keeps every match (47 of 47).
+(d) map path of the fused network (``fcooper``, trained with warped sender maps in the loop): it
+    keeps >= 85 % of the boxes path's matches at +-90 and 180 degrees (48 of 49, 48 of 48, 49 of 52):
+    what the loop teaches the RPN about turned maps.
 """
 from __future__ import annotations
 
@@ -60,18 +49,20 @@ from coff.geometry.transforms import invert, transform_points
 from coff.model.detector import load_detector
 from coff.sim.simulate import SimConfig, simulate_scenario
 
-ORIGIN, CENTRE = (0.0, 0.0), (35.2, 0.0)
+ORIGIN = (0.0, 0.0)
 RADIUS_M, MARGIN_M = 30.0, 2.0
 REF_SCORE, IOU, DECODE_SCORE = 0.5, 0.5, 0.05
 SCENE = 2  # the scene index of the cloud
 MIN_REFERENCE = 8  # fewer reference boxes would make the fractions below meaningless
 
-# (b) boxes path, +-90 degrees about the origin
-LATE_MIN_MATCHED, LATE_MAX_CENTRE_M, LATE_MAX_YAW_DEG, LATE_MAX_SCORE = 0.60, 0.40, 10.0, 0.30
-LATE_HALF_TURN_MAX_MATCHED = 0.25  # 180 degrees about the centre: pinned known failure
-# (c) map path
-MAP_MAX_SHARE_OF_LATE = 0.40  # warped-back map keeps at most this share of the boxes path's matches
+TURNS = (90.0, -90.0, 180.0)
+# (b) boxes path of the single-vehicle weights
+LATE_MIN_MATCHED, LATE_MAX_CENTRE_M, LATE_MAX_YAW_DEG, LATE_MAX_SCORE = 0.80, 0.40, 10.0, 0.30
+# (c) map path of the single-vehicle weights
+MAP_MAX_SHARE_OF_LATE = 0.50  # warped-back map keeps at most this share of the boxes path's matches
 SHIFT_M, SHIFT_MIN_MATCHED = 8.0, 0.90
+# (d) map path of the fused network
+FUSED_MIN_SHARE_OF_LATE = 0.85
 
 
 def turn_about(theta_deg: float, pivot) -> np.ndarray:
@@ -95,9 +86,8 @@ def shift_x(metres: float) -> np.ndarray:
 def setup():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    detector = load_detector("maxout_features")
-    # The clean world: maxout_features was trained on coff's first simulator, and this test is about the
-    # geometry of the two paths, not about the detector's domain gap.
+    detector = load_detector("ego")
+    # The clean world: this test is about the geometry of the two paths, not the detector's domain gap.
     cfg = SimConfig(scenario="parking", lidar="hdl64", n_senders=0, n_frames=1, seed=2024, index=SCENE, split="test",
                     world="clean")
     points = next(iter(simulate_scenario(cfg))).receiver.points
@@ -142,7 +132,7 @@ def _compare(ref: Detections, cand: Detections, region: np.ndarray) -> dict:
 
 def test_zero_turn_reproduces_the_unturned_boxes_exactly(setup):
     detector, points, fmap, ref = setup
-    T = turn_about(0.0, CENTRE)
+    T = turn_about(0.0, ORIGIN)
     assert np.array_equal(T, np.identity(4))
     via_map, via_boxes, turned, warped = _paths(detector, points, T)
     assert torch.equal(turned, fmap) and torch.equal(warped, fmap)
@@ -181,8 +171,8 @@ def test_quarter_turn_about_the_origin_maps_pillars_onto_pillars(setup, theta):
     np.testing.assert_array_equal(before.ravel()[ok], after[row[ok], col[ok]])
 
 
-@pytest.mark.parametrize("theta", [90.0, -90.0])
-def test_late_path_quarter_turn_about_the_origin_is_consistent(setup, theta):
+@pytest.mark.parametrize("theta", TURNS)
+def test_late_path_turn_about_the_origin_is_consistent(setup, theta):
     detector, points, _, ref = setup
     T = turn_about(theta, ORIGIN)
     _, via_boxes, _, _ = _paths(detector, points, T)
@@ -194,20 +184,8 @@ def test_late_path_quarter_turn_about_the_origin_is_consistent(setup, theta):
     assert r["score"] <= LATE_MAX_SCORE, r
 
 
-def test_late_path_half_turn_about_the_centre_is_not_consistent_today(setup):
-    """Pinned known failure: the detector depends on where the sensor sits (see module docstring)."""
-    detector, points, _, ref = setup
-    T = turn_about(180.0, CENTRE)
-    _, via_boxes, _, _ = _paths(detector, points, T)
-    r = _compare(ref, via_boxes, _region(ref.boxes, T, detector.cfg.grid, CENTRE))
-    assert r["ref"] >= MIN_REFERENCE, r
-    assert r["share"] <= LATE_HALF_TURN_MAX_MATCHED, (
-        f"boxes path at 180 degrees about the grid centre now matches {r['share']:.0%}: the detector got "
-        f"viewpoint-invariant; raise the pinned bound and update docs/benchmarks.md ({r})")
-
-
-@pytest.mark.parametrize("theta", [90.0, -90.0])
-def test_map_path_quarter_turn_loses_most_matches(setup, theta):
+@pytest.mark.parametrize("theta", TURNS)
+def test_map_path_turn_loses_most_matches(setup, theta):
     detector, points, _, ref = setup
     T = turn_about(theta, ORIGIN)
     via_map, via_boxes, turned, warped = _paths(detector, points, T)
@@ -231,3 +209,17 @@ def test_map_path_whole_cell_shift_is_consistent(setup):
     assert early["ref"] >= MIN_REFERENCE, early
     assert early["matched"] == late["matched"], (early, late)
     assert early["share"] >= SHIFT_MIN_MATCHED, early
+
+
+@pytest.mark.parametrize("theta", TURNS)
+def test_fused_network_reads_turned_maps(setup, theta):
+    """The network trained with warped sender maps in the loop keeps what the warp turns."""
+    _, points, _, _ = setup
+    fused = load_detector("fcooper")
+    ref = _decode(fused, _encode(fused, points))
+    T = turn_about(theta, ORIGIN)
+    via_map, via_boxes, _, _ = _paths(fused, points, T)
+    region = _region(ref.boxes, T, fused.cfg.grid, ORIGIN)
+    late, early = _compare(ref, via_boxes, region), _compare(ref, via_map, region)
+    assert late["ref"] >= MIN_REFERENCE and late["matched"] > 0, late
+    assert early["matched"] >= FUSED_MIN_SHARE_OF_LATE * late["matched"], (early, late)

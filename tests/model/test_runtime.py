@@ -2,7 +2,7 @@
 
 Tolerance (fp32, docs/model.md "Inference backends"): the head maps of ONNX Runtime and of OpenVINO
 (INFERENCE_PRECISION_HINT f32) differ from eager torch's by at most ``HEAD_ATOL`` = 1e-4 in absolute
-value (measured: about 2e-6 for both on the shipped fcooper_c32 weights); maps after the extractor by
+value (measured: about 2e-6 for both on the shipped fcooper weights); maps after the extractor by
 at most 1e-5 relative to their largest value, with exactly the same zero background.
 """
 from __future__ import annotations
@@ -101,10 +101,10 @@ def test_runtime_matches_torch_every_part(tiny, backend, tmp_path):
 
 @pytest.mark.parametrize("backend", RUNTIMES)
 def test_shipped_weights_same_boxes(backend, tmp_path, monkeypatch):
-    """The shipped fcooper_c32 weights on the small grid: the runtime's boxes are torch's."""
+    """The shipped fcooper weights on the small grid: the runtime's boxes are torch's."""
     monkeypatch.setenv("COFF_CACHE_DIR", str(tmp_path))
-    eager = load_detector("fcooper_c32", grid=SMALL_GRID, backend="torch")
-    fast = load_detector("fcooper_c32", grid=SMALL_GRID, backend=backend)
+    eager = load_detector("fcooper", grid=SMALL_GRID, backend="torch")
+    fast = load_detector("fcooper", grid=SMALL_GRID, backend=backend)
     assert backend_of(eager) == "torch" and backend_of(fast) == backend
     clouds = [_cloud(2, 6000)]
     with torch.no_grad():
