@@ -90,7 +90,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True)
     parser.add_argument("--split", default="test")
-    parser.add_argument("--weights", default="ego_3500")
+    parser.add_argument("--weights", default="ego")
     parser.add_argument("--levels", default="0,0.2,0.4,0.6", help="pose-noise sigmas (m and deg alike)")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--max-frames", type=int)
