@@ -287,6 +287,16 @@ def _commit() -> str:
         return "unknown"
 
 
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """--backend and --grid, shared with bench/sender.py."""
+    parser.add_argument("--backend", choices=BENCH_BACKENDS, default="compare",
+                        help="the detector's dense parts on this backend (coff.model.runtime); compare: eager torch "
+                             "and the fastest installed runtime, interleaved in the same run (default)")
+    parser.add_argument("--grid", choices=("weights", "360"), default="weights",
+                        help="weights: the grid the weights were trained on; 360: widen a front grid to x in "
+                             "[-70.4, 70.4] m (the issue #27 targets are on the 360-degree grid)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", required=True, help="OPV2V-layout root with >= 3 senders per frame")
@@ -306,12 +316,7 @@ def main() -> None:
     parser.add_argument("--select", default=BROADCAST_SELECT, help="the sender node's default; all: every cell")
     parser.add_argument("--score-threshold", type=float, default=0.1)
     parser.add_argument("--link-mbps", type=float, default=27.0, help="the link model of the second table")
-    parser.add_argument("--backend", choices=BENCH_BACKENDS, default="compare",
-                        help="the detector's dense parts on this backend (coff.model.runtime); compare: eager torch "
-                             "and the fastest installed runtime, interleaved in the same run (default)")
-    parser.add_argument("--grid", choices=("weights", "360"), default="weights",
-                        help="weights: the grid the weights were trained on; 360: widen a front grid to x in "
-                             "[-70.4, 70.4] m (the issue #27 targets are on the 360-degree grid)")
+    add_backend_arguments(parser)
     args = parser.parse_args()
     args.message = sender_message(args.encoding, args.compression, args.select)
     torch.set_num_threads(args.threads)

@@ -42,7 +42,7 @@ import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from receiver import (BENCH_BACKENDS, DenseTimer, _commit, _load, bench_backends,  # noqa: E402  (bench/receiver.py)
+from receiver import (DenseTimer, add_backend_arguments, _commit, _load, bench_backends,  # noqa: E402  (bench/receiver.py)
                       grid_name)
 
 from coff.data.opv2v import OPV2VDataset  # noqa: E402
@@ -117,12 +117,7 @@ def main() -> None:
     parser.add_argument("--encoding", default=BROADCAST_ENCODING, help="the sender node's default")
     parser.add_argument("--compression", default=DEFAULT_COMPRESSION)
     parser.add_argument("--select", default=BROADCAST_SELECT, help="the sender node's default; all: every cell")
-    parser.add_argument("--backend", choices=BENCH_BACKENDS, default="compare",
-                        help="the detector's dense parts on this backend (coff.model.runtime); compare: eager torch "
-                             "and the fastest installed runtime, interleaved in the same run (default)")
-    parser.add_argument("--grid", choices=("weights", "360"), default="weights",
-                        help="weights: the grid the weights were trained on; 360: widen a front grid to x in "
-                             "[-70.4, 70.4] m (the issue #27 target is on the 360-degree grid)")
+    add_backend_arguments(parser)
     args = parser.parse_args()
     args.message = sender_message(args.encoding, args.compression, args.select)
     torch.set_num_threads(args.threads)
