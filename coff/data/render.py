@@ -14,9 +14,10 @@ from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.cm import ScalarMappable
+from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
-from matplotlib.patches import Circle, Polygon
+from matplotlib.patches import Circle
 
 from coff.data.types import CoopFrame
 from coff.geometry.boxes import bev_corners, points_in_boxes
@@ -58,13 +59,14 @@ def draw_boxes(ax: Axes, boxes: np.ndarray, values: np.ndarray | None = None, cm
         norm = norm or Normalize(vmin=0.0, vmax=max(float(values.max(initial=0.0)), 1.0))
         mappable = ScalarMappable(norm=norm, cmap=colormaps[cmap])
     corners = bev_corners(boxes) if len(boxes) else np.zeros((0, 4, 2))
-    for k, footprint in enumerate(corners):
-        face = mappable.to_rgba(values[k]) if mappable is not None else "none"
-        ax.add_patch(Polygon(footprint, closed=True, facecolor=face, edgecolor=edgecolour, alpha=alpha
-                             if mappable is not None else 1.0, linestyle=linestyle, linewidth=linewidth,
-                             label=label if k == 0 else None))
-        front = footprint[[0, 3]].mean(axis=0)  # corners 0 and 3 are the front (+l/2) edge
-        ax.plot([boxes[k, 0], front[0]], [boxes[k, 1], front[1]], color=edgecolour, linewidth=linewidth)
+    # One collection per kind, not a patch per box: a 360-degree frame has hundreds of boxes per panel
+    faces = mappable.to_rgba(values) if mappable is not None else "none"
+    ax.add_collection(PolyCollection(corners, closed=True, facecolors=faces, edgecolors=edgecolour,
+                                     alpha=alpha if mappable is not None else 1.0, linestyles=linestyle,
+                                     linewidths=linewidth, label=label if len(corners) else None))
+    fronts = corners[:, [0, 3]].mean(axis=1)  # corners 0 and 3 are the front (+l/2) edge
+    ax.add_collection(LineCollection(np.stack([boxes[:, :2], fronts], axis=1), colors=edgecolour,
+                                     linewidths=linewidth))
     return mappable
 
 

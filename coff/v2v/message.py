@@ -33,23 +33,25 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from coff.geometry.grid import BEVGrid
 
 MAGIC = b"COFF"
-WIRE_VERSION = 2  # 2 added the header's codec and cells; version 1 messages are still read
-READ_VERSIONS = (1, 2)
+WIRE_VERSION = 3  # 2 added the header's codec and cells, 3 the sparse4 encoding; 1 and 2 are still read
+READ_VERSIONS = (1, 2, 3)
 _PREFIX = struct.Struct(">4sHI")  # magic, version, header length
 _SIG_LEN = struct.Struct(">H")
 MAX_HEADER_BYTES = 4096
 MAX_SIGNATURE_BYTES = 128  # a DER P-256 signature is at most 72 bytes
 MAX_SCALES = 4096
 
-ENCODINGS = ("dense32", "dense16", "int8", "sparse32", "sparse16", "sparse8")
+ENCODINGS = ("dense32", "dense16", "int8", "sparse32", "sparse16", "sparse8", "sparse4")
 COMPRESSIONS = ("none", "zstd", "lz4")
 LOSSLESS_ENCODINGS = ("dense32", "sparse32")
 DEFAULT_ENCODING = "sparse16"
 DEFAULT_COMPRESSION = "zstd"
 _VALUE_DTYPE = {"dense32": "<f4", "sparse32": "<f4", "dense16": "<f2", "sparse16": "<f2",
-                "int8": "i1", "sparse8": "i1"}
-_QUANTISED = ("int8", "sparse8")
-_SPARSE = ("sparse32", "sparse16", "sparse8")
+                "int8": "i1", "sparse8": "i1", "sparse4": "u1"}
+_QUANTISED = ("int8", "sparse8", "sparse4")
+_SPARSE = ("sparse32", "sparse16", "sparse8", "sparse4")
+_LEVELS = {"int8": 127, "sparse8": 127, "sparse4": 7}  # symmetric steps each side of 0: 8 bits, 4 bits
+_SINCE_VERSION = {"sparse4": 3}  # encodings a lower version cannot carry
 
 
 class RejectReason(str, enum.Enum):
@@ -110,7 +112,7 @@ class MessageHeader:
     raw_len: int  # bytes after decompression (exactly)
     nnz: int = 0  # non-zero cells, sparse encodings only
     index_dtype: str = ""  # "u2" or "u4", sparse encodings only
-    scale: tuple[float, ...] = ()  # int8 step: 1 value (per tensor) or C (per channel)
+    scale: tuple[float, ...] = ()  # int8 / sparse8 / sparse4 step: 1 value (per tensor) or C (per channel)
     encode_us: int = 0  # sender time from capture to these bytes (feature + message encode), us
     sent_ns: int = 0  # sender wall clock when the bytes were made (transport latency, not freshness)
     codec: str = ""  # version 2: the channel codec of the payload ("" = the full map, "c32" = 32-value code)
@@ -153,19 +155,40 @@ def _index_dtype(H: int, W: int) -> str:
     return "u2" if H * W <= 2**16 else "u4"
 
 
-def _quantise(values: np.ndarray, per_channel: bool, channel_axis: int) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetric int8: q = round(x / step), step = max|x| / 127 (per channel or per tensor)."""
+def _quantise(values: np.ndarray, per_channel: bool, channel_axis: int, levels: int = 127) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric: q = round(x / step), step = max|x| / levels (per channel or per tensor), q in [-levels, levels]."""
     if per_channel:
         axes = tuple(a for a in range(values.ndim) if a != channel_axis)
         peak = np.abs(values).max(axis=axes) if values.size else np.zeros(values.shape[channel_axis])
     else:
         peak = np.array([np.abs(values).max() if values.size else 0.0])
-    step = np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
+    step = np.where(peak > 0, peak / float(levels), 1.0).astype(np.float32)
     shape = [1] * values.ndim
     if per_channel:
         shape[channel_axis] = -1
-    q = np.clip(np.rint(values / step.reshape(shape)), -127, 127).astype(np.int8)
+    q = np.clip(np.rint(values / step.reshape(shape)), -levels, levels).astype(np.int8)
     return q, step
+
+
+def _pack_nibbles(q: np.ndarray) -> np.ndarray:
+    """(N, C) int8 in [-7, 7] -> (N, ceil(C / 2)) uint8: channel 2k in the low nibble, 2k+1 in the high one."""
+    if q.shape[1] % 2:
+        q = np.concatenate([q, np.zeros((len(q), 1), np.int8)], axis=1)  # an odd C: a zero last nibble
+    nibbles = q.view(np.uint8) & 0x0F  # two's complement, 4 bits
+    return nibbles[:, 0::2] | (nibbles[:, 1::2] << 4)
+
+
+def _unpack_nibbles(packed: np.ndarray, channels: int) -> np.ndarray:
+    """The inverse of :func:`_pack_nibbles`: (N, ceil(C / 2)) uint8 -> (N, C) int8 in [-8, 7]."""
+    nibbles = np.stack([packed & 0x0F, packed >> 4], axis=2).reshape(len(packed), 2 * packed.shape[1])[:, :channels]
+    return (nibbles.astype(np.int8) ^ 8) - 8  # sign-extend 4 bits
+
+
+def _cell_value_bytes(encoding: str, channels: int) -> int:
+    """Bytes of one sparse cell's values."""
+    if encoding == "sparse4":
+        return (channels + 1) // 2
+    return channels * np.dtype(_VALUE_DTYPE[encoding]).itemsize
 
 
 def _compress(raw: bytes, compression: str) -> bytes:
@@ -190,10 +213,10 @@ def encode_payload(features: np.ndarray, encoding: str, per_channel: bool = True
         values = fmap.reshape(C, H * W)[:, occupied].T  # (nnz, C): one row per occupied cell
         index_dtype = _index_dtype(H, W)
         fields.update(nnz=int(len(occupied)), index_dtype=index_dtype)
-        if encoding == "sparse8":
-            q, step = _quantise(values, per_channel, channel_axis=1)
+        if encoding in _QUANTISED:
+            q, step = _quantise(values, per_channel, channel_axis=1, levels=_LEVELS[encoding])
             fields["scale"] = tuple(float(s) for s in step)
-            value_bytes = q.tobytes()
+            value_bytes = (_pack_nibbles(q) if encoding == "sparse4" else q).tobytes()
         else:
             value_bytes = values.astype(_VALUE_DTYPE[encoding]).tobytes()
         raw = occupied.astype(">" + index_dtype).tobytes() + value_bytes
@@ -280,7 +303,7 @@ def _parse_grid(v) -> dict:
 
 _HEADER_KEYS = {f.name for f in MessageHeader.__dataclass_fields__.values()}
 _V2_KEYS = {"codec", "cells"}
-_KEYS_OF_VERSION = {1: _HEADER_KEYS - _V2_KEYS, 2: _HEADER_KEYS}
+_KEYS_OF_VERSION = {1: _HEADER_KEYS - _V2_KEYS, 2: _HEADER_KEYS, 3: _HEADER_KEYS}
 
 
 def parse_header(header_bytes: bytes) -> MessageHeader:
@@ -313,6 +336,8 @@ def _parse_header(header_bytes: bytes) -> MessageHeader:
     encoding, compression = _as_str(d, "encoding"), _as_str(d, "compression")
     if encoding not in ENCODINGS or compression not in COMPRESSIONS:
         raise Rejected(RejectReason.MALFORMED, f"unknown encoding/compression {encoding!r}/{compression!r}")
+    if version < _SINCE_VERSION.get(encoding, 1):
+        raise Rejected(RejectReason.MALFORMED, f"encoding {encoding} needs version {_SINCE_VERSION[encoding]}")
     if _as_str(d, "dtype") != "float32":
         raise Rejected(RejectReason.MALFORMED, "header field 'dtype' must be 'float32'")
     index_dtype = _as_str(d, "index_dtype")
@@ -364,7 +389,7 @@ def expected_raw_len(header: MessageHeader) -> int:
     C, H, W = header.shape
     if header.encoding in _SPARSE:
         index_bytes = 2 if header.index_dtype == "u2" else 4
-        return header.nnz * (index_bytes + C * np.dtype(_VALUE_DTYPE[header.encoding]).itemsize)
+        return header.nnz * (index_bytes + _cell_value_bytes(header.encoding, C))
     return C * H * W * np.dtype(_VALUE_DTYPE[header.encoding]).itemsize
 
 
@@ -381,7 +406,7 @@ def _check_sizes(header: MessageHeader, limits: Limits) -> None:
         raise Rejected(RejectReason.MALFORMED, "nnz set for a dense encoding")
     if header.encoding in _QUANTISED:
         if len(header.scale) not in (1, C) or not all(s > 0 for s in header.scale):
-            raise Rejected(RejectReason.MALFORMED, f"int8 needs 1 or {C} positive scales")
+            raise Rejected(RejectReason.MALFORMED, f"{header.encoding} needs 1 or {C} positive scales")
     elif header.scale:
         raise Rejected(RejectReason.MALFORMED, "scale set for a float encoding")
     if header.raw_len != expected_raw_len(header):
@@ -437,9 +462,12 @@ def decode_payload(envelope: Envelope, limits: Limits = Limits()) -> np.ndarray:
         cells = np.frombuffer(raw, dtype=">" + h.index_dtype, count=h.nnz).astype(np.int64)  # (nnz,)
         if h.nnz and (cells[-1] >= H * W or np.any(np.diff(cells) <= 0)):
             raise Rejected(RejectReason.MALFORMED, "sparse indices must be strictly increasing and < H*W")
-        values = np.frombuffer(raw, dtype=value_dtype, offset=index_bytes).reshape(h.nnz, C)  # (nnz, C)
+        row = _cell_value_bytes(h.encoding, C) // value_dtype.itemsize  # one row per cell
+        values = np.frombuffer(raw, dtype=value_dtype, offset=index_bytes).reshape(h.nnz, row)
+        if h.encoding == "sparse4":
+            values = _unpack_nibbles(values, C)
         values = values.astype(np.float32)
-        if h.encoding == "sparse8":
+        if h.encoding in _QUANTISED:
             values *= np.asarray(h.scale, dtype=np.float32)[None, :]
         fmap = np.zeros((C, H * W), dtype=np.float32)
         fmap[:, cells] = values.T

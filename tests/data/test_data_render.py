@@ -52,8 +52,9 @@ def test_draw_boxes_shades_by_value():
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     mappable = draw_boxes(ax, _frame().gt.boxes, values=np.array([0.0, 5.0, 10.0]))
-    faces = [p.get_facecolor() for p in ax.patches]
-    assert len(faces) == 3 and faces[0] != faces[2]
+    faces = ax.collections[0].get_facecolor()  # one polygon per box, shaded by its value
+    assert len(ax.collections[0].get_paths()) == 3 and len(faces) == 3 and tuple(faces[0]) != tuple(faces[2])
+    np.testing.assert_allclose(faces[2], mappable.to_rgba(10.0, alpha=0.6))
     assert mappable.norm.vmax == 10.0
     assert draw_boxes(ax, np.zeros((0, 7))) is None
 

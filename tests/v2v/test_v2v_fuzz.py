@@ -57,9 +57,9 @@ def _as_version_1(data: bytes) -> bytes:
     return signed + struct.pack(">H", len(signature)) + signature
 
 
-VALID = [_valid(e, c) for e in ("dense32", "int8", "sparse16", "sparse8") for c in ("none", "zstd", "lz4")]
+VALID = [_valid(e, c) for e in ("dense32", "int8", "sparse16", "sparse8", "sparse4") for c in ("none", "zstd", "lz4")]
 VALID_V1 = [_as_version_1(_valid(e, "zstd")) for e in ("sparse16", "int8")]
-VALID_CODE = [_valid_code(e) for e in ("sparse16", "sparse8", "dense16")]
+VALID_CODE = [_valid_code(e) for e in ("sparse16", "sparse8", "sparse4", "dense16")]
 
 
 def _decode_only_rejected(data: bytes) -> None:

@@ -42,17 +42,19 @@ def test_round_trip_every_encoding(encoding, compression):
     if encoding in LOSSLESS_ENCODINGS:
         assert np.array_equal(decoded, fmap)
     else:
-        step = np.abs(fmap).max(axis=(1, 2)) / 127  # per-channel int8 step bounds the error
-        tol = step[:, None, None] / 2 + 1e-6 if "8" in encoding else np.abs(fmap) * 2**-10 + 1e-7
+        levels = {"int8": 127, "sparse8": 127, "sparse4": 7}.get(encoding)
+        step = np.abs(fmap).max(axis=(1, 2)) / (levels or 1)  # the per-channel step bounds the error
+        tol = step[:, None, None] / 2 + 1e-6 if levels else np.abs(fmap) * 2**-10 + 1e-7
         assert np.all(np.abs(decoded - fmap) <= tol)
-    assert np.array_equal(decoded == 0, fmap == 0) or "8" in encoding  # background stays exactly zero
+    quantised = encoding in ("int8", "sparse8", "sparse4")
+    assert np.array_equal(decoded == 0, fmap == 0) or quantised  # background stays exactly zero
     assert np.all(decoded[:, ~np.any(fmap != 0, axis=0)] == 0)
 
 
 def test_byte_layout_matches_the_documented_format():
     data = message(encoding="sparse16", compression="none")
     magic, version, header_len = struct.unpack_from(">4sHI", data, 0)
-    assert magic == MAGIC == b"COFF" and version == 2
+    assert magic == MAGIC == b"COFF" and version == WIRE_VERSION == 3
     header = json.loads(data[10:10 + header_len])
     assert list(header) == sorted(header)  # canonical: sorted keys
     payload_end = 10 + header_len + header["payload_len"]
@@ -68,6 +70,35 @@ def test_sparse_beats_dense_and_default_fits_the_link():
     sizes = {enc: len(message(encoding=enc, compression="zstd")) for enc in ENCODINGS}
     assert sizes["sparse16"] < sizes["dense16"] and sizes["sparse8"] < sizes["int8"]
     assert len(message()) <= 337_500  # the default (sparse16 + zstd) fits 27 Mbit/s at 10 Hz
+
+
+def test_sparse4_packs_two_values_per_byte_low_nibble_first():
+    fmap = np.zeros((3, 4, 5), np.float32)
+    fmap[:, 1, 2] = [7.0, -7.0, 3.0]  # per-channel steps 1, 1, 3/7: codes 7, -7, 7
+    fmap[:, 3, 4] = [-1.0, 2.0, -3.0]  # codes -1, 2, -7
+    data = message(fmap, encoding="sparse4", compression="none", grid=BEVGrid(x_range=(0.0, 4.0), y_range=(0.0, 3.2)))
+    header = parse_envelope(data).header
+    payload = bytes(parse_envelope(data).payload)
+    assert header.nnz == 2 and header.raw_len == 2 * (2 + 2) and header.version == 3
+    assert np.frombuffer(payload, ">u2", count=2).tolist() == [1 * 5 + 2, 3 * 5 + 4]
+    # cell (1, 2): low nibble 7, high nibble -7 = 0x9; then 7 and a zero pad nibble
+    # cell (3, 4): -1 = 0xF and 2; then -7 = 0x9 and the pad
+    assert payload[4:] == bytes([0x97, 0x07, 0x2F, 0x09])
+    _, decoded = decode_message(data)
+    np.testing.assert_allclose(decoded, fmap, atol=1e-6)
+
+
+def test_sparse4_is_half_of_sparse8_and_no_older_version_carries_it():
+    fmap = sparse_map()
+    raw = {e: parse_envelope(message(fmap, encoding=e, compression="none")).header.raw_len for e in ("sparse8", "sparse4")}
+    nnz = parse_envelope(message(fmap, encoding="sparse4")).header.nnz
+    assert raw == {"sparse8": nnz * (2 + 128), "sparse4": nnz * (2 + 64)}
+    base = parse_envelope(message(fmap, encoding="sparse4", compression="none"))
+    header = MessageHeader(**{**base.header.__dict__, "version": 2}).to_json_bytes()
+    forged = struct.pack(">4sHI", MAGIC, 2, len(header)) + header + bytes(base.payload) + struct.pack(">H", 0)
+    with pytest.raises(Rejected, match="needs version 3") as err:
+        decode_message(forged)
+    assert err.value.reason is RejectReason.MALFORMED
 
 
 def test_per_tensor_int8_has_one_scale():
