@@ -198,6 +198,9 @@ class OrtRunner:
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
+        # Its idle threads would spin after each run and steal the cores from the torch work between runs
+        # (voxeliser, warp, NMS): that doubled the receiver's warp on 2 cores (docs/benchmarks.md)
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.input_names = list(input_names)
 

@@ -33,10 +33,10 @@ __all__ = ["BACKENDS", "RUNTIMES", "AUTO_ORDER", "accelerate", "add_backend_argu
 
 BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 RUNTIMES = ("onnxruntime", "openvino")  # the exported-graph backends
-AUTO_ORDER = ("openvino", "onnxruntime")  # fastest first on the development CPU (issue #27, bench/runtime.py)
+AUTO_ORDER = ("onnxruntime", "openvino")  # the faster first on the project's CPU (bench/runtime.py, docs/benchmarks.md)
 
 BACKEND_HELP = ("inference backend of the detector's dense parts (extractor, wire codec, RPN + head): auto = the "
-                "fastest installed (openvino, then onnxruntime), torch = eager PyTorch; CUDA and training always "
+                "fastest installed (onnxruntime, then openvino), torch = eager PyTorch; CUDA and training always "
                 "run torch, a missing runtime falls back to torch with a warning (docs/model.md)")
 
 # What load_detector accelerates with when it is given no backend: eager torch for library use (training,
