@@ -44,3 +44,30 @@ def test_the_pattern_finds_what_it_should():
             "relative data/heldout, docs/data/x.md, https://example.org/work/x and report/tmp/z are fine\n")
     assert absolute_paths(text) == [(1, "/work/data/heldout`"), (2, "/tmp/rx_data"), (3, "/home/me/x)"),
                                     (3, "/mnt/disk/y")]
+
+
+# A heading says what its section measures; an issue number is the history of a change, not a title.
+ISSUE_IN_HEADING = re.compile(r"^#{1,6} .*(#\d+|\bissue\b)", re.IGNORECASE)
+
+
+def issue_headings(text: str) -> list[tuple[int, str]]:
+    """(1-based line, heading) of every markdown heading that names an issue (fenced code is skipped)."""
+    found, fenced = [], False
+    for number, line in enumerate(text.splitlines(), 1):
+        if line.startswith("```"):
+            fenced = not fenced
+        elif not fenced and ISSUE_IN_HEADING.match(line):
+            found.append((number, line))
+    return found
+
+
+@pytest.mark.parametrize("doc", DOCUMENTS, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_no_heading_names_an_issue(doc: Path):
+    found = issue_headings(doc.read_text())
+    assert not found, "\n".join(f"{doc.relative_to(ROOT).as_posix()}:{n}: {h}" for n, h in found)
+
+
+def test_the_heading_rule_finds_what_it_should():
+    text = "## Receiver (issue #27)\n```bash\n# issue #3 in a shell comment\n```\n### Step 2 of #12\n## Speed, see #27 in the text\n"
+    assert issue_headings(text) == [(1, "## Receiver (issue #27)"), (5, "### Step 2 of #12"),
+                                    (6, "## Speed, see #27 in the text")]
