@@ -5,7 +5,7 @@ multilane + intersection streets, labels in the camera image (``coff simulate --
 Then runs ``coff detect --method ego`` with each weights file and scores it with
 ``coff eval --predictions`` (BEV IoU 0.5; precision and recall at confidence 0.5, AP over all).
 
-    .venv/bin/python bench/kitti_like.py --weights old=/tmp/ego_v1.safetensors new=coff/weights/ego.safetensors
+    .venv/bin/python bench/kitti_like.py --weights old=ego_v1.safetensors new=coff/weights/ego.safetensors
 """
 from __future__ import annotations
 

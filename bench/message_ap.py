@@ -7,7 +7,7 @@ every setting reuses its maps.  AP is over all scores, detections sorted across 
 (coff.eval.metrics); Δ is the paired-bootstrap difference against METHOD on its shipped weights with
 today's full map (``full`` = sparse16 + zstd, every occupied cell).
 
-    .venv/bin/python bench/message_ap.py --data /work/data/heldout --split test \\
+    .venv/bin/python bench/message_ap.py --data data/heldout --split test \\
         --runs fcooper=fcooper coff=coff fcooper=fcooper_c32 coff=coff_c32 \\
         --messages full sparse8 sparse16,select=0.3:2 sparse8,select=0.3:2
 """

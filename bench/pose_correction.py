@@ -18,7 +18,7 @@ Printed per level and rule: the senders with evidence (>= 3 shared confident car
 refitted ones before and after, the share of fits that made the error smaller, and the mean error over
 all senders that are fused (dropped ones left out).
 
-    .venv/bin/python bench/pose_correction.py --data /work/data/heldout --split test
+    .venv/bin/python bench/pose_correction.py --data data/heldout --split test
 """
 from __future__ import annotations
 

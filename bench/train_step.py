@@ -1,6 +1,6 @@
 """Training-step benchmark: ms per sample of today's path against the faster one, in one run.
 
-    .venv/bin/python bench/train_step.py --data /work/data/train_v4 [--split train] [--steps 6]
+    .venv/bin/python bench/train_step.py --data data/train_v4 [--split train] [--steps 6]
 
 A step is what `coff train` does for one batch of 2 frames: read the frames, augment them (GT sampling,
 flip/rotate/scale, point drop, intensity jitter), encode every agent, fuse (F-Cooper, sender maps

@@ -1,7 +1,7 @@
 """V2V benchmark: bytes per message per encoding, reconstruction error, detection agreement with
 dense fp32, and per-frame latency (capture -> boxes, excluding waiting) for 1-3 senders.
 
-    .venv/bin/python bench/v2v.py --data /tmp/v2v/sim --frames 4
+    .venv/bin/python bench/v2v.py --data data/v2v3 --frames 4
 
 Latency uses the receiver node's own definition (coff/v2v/nodes.py): max(own encode, max over
 senders of sender encode + Zenoh loopback transport) + decode/verify of all + warp/fuse + head.

@@ -26,7 +26,7 @@ Printed (markdown):
    constants keep.  A second row per window keeps the sender's own A_o/A in X instead of the
    window's (S local only), to show what the window's area term does.
 
-    .venv/bin/python bench/x_split.py --data /work/data/train_v4 --split validate
+    .venv/bin/python bench/x_split.py --data data/train_v4 --split validate
     .venv/bin/python bench/x_split.py --weights fcooper --align features --frames 20
 """
 from __future__ import annotations
@@ -272,7 +272,7 @@ def cell_table(runs: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", nargs="+", default=["coff", "fcooper"], help="shipped names or checkpoints")
-    parser.add_argument("--data", default="/work/data/train_v4", help="OPV2V-layout dataset root")
+    parser.add_argument("--data", default="data/train_v4", help="OPV2V-layout dataset root")
     parser.add_argument("--split", default="validate")
     parser.add_argument("--frames", type=int, default=0, help="frames spread over the split (0: all)")
     parser.add_argument("--align", choices=ALIGNMENTS, default=None,
