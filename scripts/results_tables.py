@@ -11,8 +11,10 @@ from __future__ import annotations
 import json
 import sys
 
-PAIRS = ("fcooper - late", "coff - late", "coff_noenh - late", "attfuse - late", "early - fcooper",
-         "coff - fcooper", "coff_noenh - fcooper", "coff - coff_noenh")
+from coff.eval.stats import pair_key
+
+PAIRS = (("fcooper", "late"), ("coff", "late"), ("coff_noenh", "late"), ("attfuse", "late"), ("early", "fcooper"),
+         ("coff", "fcooper"), ("coff_noenh", "fcooper"), ("coff", "coff_noenh"))
 
 
 def pct(value) -> str:
@@ -24,12 +26,11 @@ def ap_cell(result: dict) -> str:
     return pct(result["ap"]) + ("" if low is None else f" [{pct(low)}, {pct(high)}]")
 
 
-def pair_difference(significance: dict, pair: str) -> dict | None:
+def pair_difference(significance: dict, a: str, b: str) -> dict | None:
     """a − b as recorded, or b − a negated (the report keeps one order of each pair)."""
-    if pair in significance:
-        return significance[pair]
-    a, b = pair.split(" - ")
-    sig = significance.get(f"{b} - {a}")
+    if pair_key(a, b) in significance:
+        return significance[pair_key(a, b)]
+    sig = significance.get(pair_key(b, a))
     if sig is None:
         return None
     low, high = sig["diff_ap_ci95"]
@@ -54,9 +55,9 @@ def ap_table(m: dict, scenarios: list[str]) -> list[str]:
 def difference_table(m: dict, scenarios: list[str]) -> list[str]:
     order = ["all"] + [s for s in scenarios if s != "all"]
     rows = ["| a − b | " + " | ".join(order) + " |", "|---|" + "---|" * len(order)]
-    for pair in PAIRS:
-        cells = [diff_cell(pair_difference(m["significance"].get(s, {}), pair)) for s in order]
-        rows.append(f"| {pair.replace(' - ', ' − ')} | " + " | ".join(cells) + " |")
+    for a, b in PAIRS:
+        cells = [diff_cell(pair_difference(m["significance"].get(s, {}), a, b)) for s in order]
+        rows.append(f"| {a} − {b} | " + " | ".join(cells) + " |")
     return rows
 
 

@@ -48,9 +48,9 @@ DEFAULT_ENCODING = "sparse16"
 DEFAULT_COMPRESSION = "zstd"
 _VALUE_DTYPE = {"dense32": "<f4", "sparse32": "<f4", "dense16": "<f2", "sparse16": "<f2",
                 "int8": "i1", "sparse8": "i1", "sparse4": "u1"}
-_QUANTISED = ("int8", "sparse8", "sparse4")
-_SPARSE = ("sparse32", "sparse16", "sparse8", "sparse4")
 _LEVELS = {"int8": 127, "sparse8": 127, "sparse4": 7}  # symmetric steps each side of 0: 8 bits, 4 bits
+_QUANTISED = tuple(_LEVELS)
+_SPARSE = ("sparse32", "sparse16", "sparse8", "sparse4")
 _SINCE_VERSION = {"sparse4": 3}  # encodings a lower version cannot carry
 
 
