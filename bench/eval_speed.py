@@ -20,7 +20,8 @@ Three runs of the same command, the same .venv python, the same data and thread 
                  out with ``git worktree add --detach`` into a temporary folder and run with
                  ``PYTHONPATH=<that folder> python -m coff.cli eval ...`` (removed at the end)
     (b) torch    the working tree, ``--backend torch``
-    (c) auto     the working tree, ``--backend auto`` (the fastest installed runtime)
+    (c) auto     the working tree, ``--backend auto`` (each part on the runtime it times faster here)
+    (d) auto bf16  the working tree, ``--backend auto --precision bf16`` (where the CPU has bfloat16)
 
 Each is run once untimed on one frame first (``--max-frames 1``: bytecode of the checked-out tree, the
 runtime's graph export into its cache, the data in the page cache), then ``--repeats`` times, the three
@@ -82,7 +83,8 @@ def eval_command(args, out: Path, backend: str | None, frames: int) -> list[str]
     if args.same_weights:
         cmd += ["--weights-dir", str(Path(args.same_weights).resolve())]
     if backend is not None:
-        cmd += ["--backend", backend]
+        name, _, precision = backend.partition(" ")
+        cmd += ["--backend", name] + (["--precision", precision] if precision else [])
     return cmd
 
 
@@ -159,6 +161,10 @@ def main() -> int:
             runs = [{"label": "(a) old", "code": commit[:10], "tree": tree, "backend": None},
                     {"label": "(b) torch", "code": head, "tree": ROOT, "backend": "torch"},
                     {"label": "(c) auto", "code": head, "tree": ROOT, "backend": "auto"}]
+            from coff.model.runtime import bf16_supported
+
+            if bf16_supported():
+                runs.append({"label": "(d) auto bf16", "code": head, "tree": ROOT, "backend": "auto bf16"})
             for k, run in enumerate(runs):
                 run["out"], run["walls"] = tmp / f"run{k}", []
                 run["out"].mkdir()
@@ -182,10 +188,10 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for run in runs:
         backend = run["backend"] or "eager torch (no runtime)"
-        if backend == "auto":
+        if backend.startswith("auto"):
             from coff.model.runtime import resolve_backend  # the working tree's choice (imports no torch)
 
-            backend = f"auto = {resolve_backend('auto')}"
+            backend = f"{backend} = {resolve_backend('auto')}"
         print(f"| {run['label']} | {run['code']} | {backend} | {run['grid']} | {run['region']} | {run['weights_dir']} | "
               f"{run['wall']:.1f} | {run['own_s']} | {old['wall'] / run['wall']:.2f}x | {_ap_diff(run['ap'], old['ap'])} | "
               f"{_ap_diff(run['ap'], torch_run['ap'])} |")

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from coff.data.opv2v import OPV2VDataset
-from coff.model.runtime import BACKENDS, resolve_backend
+from coff.model.runtime import BACKENDS, PRECISIONS, resolve_backend
 
 COFF = [sys.executable, "-m", "coff.cli"]
 TARGET_FUSED = 0.95  # issue #27: share of frames fused with the sender (one sender)
@@ -71,7 +71,10 @@ def prewarm(args, dataset, scenario: str, cav: int, backend: str) -> str:
     from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS, compose, sender_message
 
     torch.set_num_threads(1)  # as the nodes (OMP_NUM_THREADS=1); the cache key does not depend on it
-    detector = load_detector(BROADCAST_WEIGHTS[args.fusion], backend=backend)
+    from coff.model.runtime import accelerate
+
+    detector = accelerate(load_detector(BROADCAST_WEIGHTS[args.fusion], backend="torch"), backend,
+                          precision=args.precision)  # choices of "auto" are timed here, before the clock starts
     points = dataset.agent(scenario, cav, dataset.timestamps(scenario)[0]).points
     with torch.no_grad():
         fmap = _encode(detector, points)
@@ -95,7 +98,7 @@ def run_fleet(args, dataset, scenario: str, n_senders: int, backend: str) -> tup
                        stdout=subprocess.DEVNULL)
         endpoint = f"tcp/127.0.0.1:{args.port}"
         common = ["--data", args.data, "--split", args.split, "--scenario", scenario, "--fusion", args.fusion,
-                  "--backend", backend, *frames]
+                  "--backend", backend, "--precision", args.precision if backend != "torch" else "fp32", *frames]
         receiver = subprocess.Popen(COFF + ["node", "receiver", *common, "--cav", str(cavs[0]), "--trust",
                                             str(tmp / "keys" / "trust"), "--out", str(tmp / "rx"), "--listen", endpoint,
                                             "--wait-senders", str(n_senders), "--budget-ms", str(args.budget_ms),
@@ -126,12 +129,14 @@ def main() -> int:
     parser.add_argument("--backend", choices=BACKENDS + ("compare",), default="auto",
                         help="every node's --backend; compare: each fleet with the fastest installed runtime, then "
                              "with eager torch")
+    parser.add_argument("--precision", choices=PRECISIONS, default="fp32", help="every runtime node's --precision")
     parser.add_argument("sender_flags", nargs="*", help="after --: extra flags for every sender")
     args = parser.parse_args()
     dataset = OPV2VDataset(args.data, args.split)
     scenario = dataset.scenarios()[0]
     backends = fleet_backends(args.backend)
-    label = {b: b if b == "torch" else f"{resolve_backend(b)}" + (" (auto)" if b == "auto" else "") for b in backends}
+    bf16 = " bf16" if args.precision == "bf16" else ""
+    label = {b: b if b == "torch" else f"{resolve_backend(b)}{bf16}" + (" (auto)" if b == "auto" else "") for b in backends}
     grids = {b: prewarm(args, dataset, scenario, dataset.cav_ids(scenario)[0], b) for b in backends}
     print(f"{scenario}: 1 receiver + {' or '.join(map(str, args.senders))} senders, each its own process, on "
           f"{os.cpu_count()} cores; --fusion {args.fusion} on {'; '.join(sorted(set(grids.values())))}, backend "

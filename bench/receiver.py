@@ -67,7 +67,7 @@ from coff.fusion.defence import DefenceConfig
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import matrix_to_pose
 from coff.model.detector import load_detector
-from coff.model.runtime import BACKENDS, backend_of, resolve_backend
+from coff.model.runtime import BACKENDS, PRECISIONS, accelerate, backend_of, resolve_backend
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
 from coff.v2v.keys import TrustStore, generate_private_key
 from coff.v2v.link import LinkModel, arrival_times
@@ -87,12 +87,14 @@ TARGET_P90 = 1.2  # p90 <= 1.2 x median
 TARGET_DENSE_X = 2.5  # dense parts >= 2.5 x faster than eager torch, same run
 
 
-def bench_backends(choice: str) -> list[str]:
-    """The backends one run times: ``compare`` = eager torch and the fastest installed runtime (auto's choice)."""
+def bench_backends(choice: str, precision: str = "fp32") -> list[str]:
+    """The backends one run times, as labels ("auto", "openvino bf16", ...): ``compare`` = eager torch and
+    ``auto`` (each part on the runtime it times faster); ``precision`` applies to the runtimes."""
+    suffix = "" if precision == "fp32" else f" {precision}"
     if choice != "compare":
-        return [choice]
+        return [choice if choice == "torch" else choice + suffix]
     fastest = resolve_backend("auto")  # warns once when no runtime imports: then torch alone, no ratio
-    return ["torch"] if fastest == "torch" else ["torch", fastest]
+    return ["torch"] if fastest == "torch" else ["torch", fastest + suffix]
 
 
 class DenseTimer:
@@ -137,17 +139,18 @@ class QueuedTransport(Liveliness):
             self.mark(key, alive=True)
 
 
-def _load(weights: str, backend: str = "torch", grid: str = "weights"):
-    """The detector on ``backend``; ``grid="360"`` widens a front-grid set of weights to x in [-70.4, 70.4] m
-    (the anchors follow the grid; the 360-degree receiver of issue #27 before its own weights ship)."""
+def _load(weights: str, label: str = "torch", grid: str = "weights"):
+    """The detector on the backend ``label`` names ("auto", "openvino bf16", ...); ``grid="360"`` widens a
+    front-grid set of weights to x in [-70.4, 70.4] m (the anchors follow the grid)."""
+    backend, _, precision = label.partition(" ")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         warnings.simplefilter("always", RuntimeWarning)  # a runtime that falls back to torch says so
-        detector = load_detector(weights, backend=backend)
+        detector = load_detector(weights, backend="torch")
         g = detector.cfg.grid
         if grid == "360" and tuple(g.x_range) != tuple(BEVGrid().x_range):
-            detector = load_detector(weights, backend=backend, grid=dataclasses.replace(g, x_range=BEVGrid().x_range))
-        return detector
+            detector = load_detector(weights, backend="torch", grid=dataclasses.replace(g, x_range=BEVGrid().x_range))
+        return accelerate(detector, backend, precision=precision or "fp32")
 
 
 def _sender_maps(detector, frames) -> list[dict[int, torch.Tensor]]:
@@ -292,6 +295,8 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=BENCH_BACKENDS, default="compare",
                         help="the detector's dense parts on this backend (coff.model.runtime); compare: eager torch "
                              "and the fastest installed runtime, interleaved in the same run (default)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                        help="the runtimes' arithmetic (coff.model.runtime; bf16: OpenVINO in bfloat16); torch is fp32")
     parser.add_argument("--grid", choices=("weights", "360"), default="weights",
                         help="weights: the grid the weights were trained on; 360: widen a front grid to x in "
                              "[-70.4, 70.4] m (the issue #27 targets are on the 360-degree grid)")
@@ -320,7 +325,7 @@ def main() -> None:
     args = parser.parse_args()
     args.message = sender_message(args.encoding, args.compression, args.select)
     torch.set_num_threads(args.threads)
-    backends = bench_backends(args.backend)
+    backends = bench_backends(args.backend, args.precision)
     dataset = OPV2VDataset(args.data, args.split)
     scenario = dataset.scenarios()[0]
     frames = [dataset.frame(scenario, t) for t in dataset.timestamps(scenario)[:args.frames]]

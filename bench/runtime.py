@@ -11,8 +11,9 @@ inputs (the map and pseudo-image of a seeded synthetic cloud):
 * eager torch (the detector as it trains; its convolutions already run channels-last inside);
 * torch, channels-last: the whole module and its inputs converted to channels-last memory;
 * ``torch.compile`` (inductor), skipped with a note when it does not compile on this CPU (``--no-compile``);
-* ONNX Runtime and OpenVINO (f32) through :func:`coff.model.runtime.accelerate`, the path ``coff
-  detect`` / ``eval`` / ``node`` take (numpy conversions included).
+* ONNX Runtime and OpenVINO (f32), OpenVINO in bfloat16 (where the CPU has it) and ``auto`` (each part
+  on the runtime it times faster here; the note names it) through :func:`coff.model.runtime.accelerate`,
+  the path ``coff detect`` / ``eval`` / ``node`` take (numpy conversions included).
 
 The table gives the median and p90 over ``--repeats`` calls after ``--warmup`` calls, the speed-up
 against eager torch measured in the same run (``x`` = torch median / median), the largest absolute
@@ -35,10 +36,13 @@ import torch
 
 from coff.geometry.grid import BEVGrid
 from coff.model.detector import load_detector
-from coff.model.runtime import RUNTIMES, accelerate, backend_of, cache_dir, runtime_available
+from coff.model.runtime import accelerate, backend_of, bf16_supported, cache_dir, resolve_backend, runtime_available
 
 GRID_360 = BEVGrid(x_range=(-70.4, 70.4), y_range=(-40.0, 40.0), z_range=(-3.0, 1.0), cell=0.4, stride=2)
-VARIANTS = ("torch", "torch channels-last", "torch.compile", *RUNTIMES)
+RUNTIME_VARIANTS = {"onnxruntime": ("onnxruntime", "fp32"), "openvino": ("openvino", "fp32"),
+                    "openvino bf16": ("openvino", "bf16"), "auto": ("auto", "fp32")}  # name -> (backend, precision)
+VARIANTS = ("torch", "torch channels-last", "torch.compile", *RUNTIME_VARIANTS)
+AUTO_PARTS = {"RPN+head": ("head",), "extractor": ("extractor",), "codec": ("compress", "restore")}
 
 
 def synthetic_cloud(grid: BEVGrid, points: int, seed: int = 0) -> torch.Tensor:
@@ -74,14 +78,16 @@ def variants(detector, args, cache: Path) -> dict[str, tuple[object, str]]:
     last = copy.deepcopy(detector).to(memory_format=torch.channels_last)
     out["torch channels-last"] = (last, "")
     out["torch.compile"] = (None, "--no-compile") if args.no_compile else (detector, "")
-    for name in RUNTIMES:
+    for name, (backend, precision) in RUNTIME_VARIANTS.items():
         if name not in args.backends:
             out[name] = (None, "not asked (--backends)")
-        elif runtime_available(name) is not None:
-            out[name] = (None, f"not installed ({runtime_available(name)})")
+        elif backend != "auto" and runtime_available(backend) is not None:
+            out[name] = (None, f"not installed ({runtime_available(backend)})")
+        elif precision == "bf16" and not bf16_supported():
+            out[name] = (None, "no native bfloat16 on this CPU")
         else:
-            det = accelerate(copy.deepcopy(detector), name, cache=cache)
-            out[name] = (det, "") if backend_of(det) == name else (None, "fell back to torch")
+            det = accelerate(copy.deepcopy(detector), backend, cache=cache, precision=precision)
+            out[name] = (det, "") if resolve_backend(backend) != "torch" else (None, "fell back to torch")
     return out
 
 
@@ -123,6 +129,9 @@ def bench_grid(label: str, detector, args, cache: Path) -> list[dict]:
                 continue
             calls[variant] = (call, feed)
             row["outputs"] = flat(out)
+            if variant == "auto":
+                chosen = {n: p.backend for n, p in det._coff_runtime.parts.items() if p.backend}
+                row["note"] = "chose " + ", ".join(f"{n}: {b}" for n, b in chosen.items() if n in AUTO_PARTS[part])
         with torch.no_grad():
             for _ in range(args.repeats):
                 for variant, (call, feed) in calls.items():
@@ -159,7 +168,7 @@ def main(argv=None) -> int:
                         help="front: the weights' own grid; 360: x in [-70.4, 70.4], y in [-40, 40]")
     parser.add_argument("--parts", nargs="+", choices=("RPN+head", "extractor", "codec"),
                         default=["RPN+head", "extractor", "codec"])
-    parser.add_argument("--backends", nargs="+", choices=RUNTIMES, default=list(RUNTIMES))
+    parser.add_argument("--backends", nargs="+", choices=tuple(RUNTIME_VARIANTS), default=list(RUNTIME_VARIANTS))
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the runtimes use as many)")
     parser.add_argument("--repeats", type=int, default=15, help="timed calls per measure")
     parser.add_argument("--warmup", type=int, default=3, help="untimed calls first (the first one is reported)")

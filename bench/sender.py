@@ -121,7 +121,7 @@ def main() -> None:
     args = parser.parse_args()
     args.message = sender_message(args.encoding, args.compression, args.select)
     torch.set_num_threads(args.threads)
-    backends = bench_backends(args.backend)
+    backends = bench_backends(args.backend, args.precision)
     dataset = OPV2VDataset(args.data, args.split)
     scenario = dataset.scenarios()[0]
     frames = [dataset.frame(scenario, t) for t in dataset.timestamps(scenario)[:args.frames]]

@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     before = warnings.formatwarning
     warnings.formatwarning = lambda message, *_: f"coff {args.command}: warning: {one_line(str(message))}\n"
-    backend = _set_backend(getattr(args, "backend", None))
+    inference = getattr(args, "backend", None) is not None  # coff train's --precision is its own
+    backend = _set_backend(getattr(args, "backend", None), getattr(args, "precision", None) if inference else None)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt as err:
@@ -60,16 +61,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         warnings.formatwarning = before
-        _set_backend(backend)
+        _set_backend(*backend)
 
 
-def _set_backend(backend: str | None) -> str | None:
-    """A command's ``--backend`` becomes what coff.model.detector.load_detector uses; returns the one before."""
-    if backend is None:
-        return None
-    from coff.model.runtime import set_default_backend
+def _set_backend(backend: str | None, precision: str | None) -> tuple[str | None, str | None]:
+    """A command's ``--backend`` / ``--precision`` become what load_detector uses; returns the ones before."""
+    from coff.model.runtime import set_default_backend, set_default_precision
 
-    return set_default_backend(backend)
+    return (None if backend is None else set_default_backend(backend),
+            None if precision is None else set_default_precision(precision))
 
 
 def one_line(message: str) -> str:

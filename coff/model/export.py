@@ -22,6 +22,8 @@ import hashlib
 import json
 import logging
 import os
+import platform
+import time
 import tempfile
 import threading
 import warnings
@@ -79,6 +81,7 @@ class Part:
     threads: int = 0
     failed: bool = False
     path: Path | None = None
+    backend: str | None = None  # the runtime that runs it ("auto" chooses per part)
 
     def tensors(self) -> list[Tensor]:
         return [t for m in self.modules for t in (*m.parameters(), *m.buffers())]
@@ -189,7 +192,7 @@ def build_artifact(part: Part, backend: str, path: Path) -> None:
 
 # ---------------------------------------------------------------------------------------------- runners
 class OrtRunner:
-    def __init__(self, path: Path, threads: int, input_names, output_names):
+    def __init__(self, path: Path, threads: int, input_names, output_names, precision: str = "fp32"):
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -212,13 +215,14 @@ _ov_core = None
 
 
 class OvRunner:
-    def __init__(self, path: Path, threads: int, input_names, output_names):
+    def __init__(self, path: Path, threads: int, input_names, output_names, precision: str = "fp32"):
         import openvino as ov
 
         global _ov_core
         if _ov_core is None:
             _ov_core = ov.Core()
-        config = {"INFERENCE_PRECISION_HINT": "f32",  # agree with torch (no bf16 / fp16 on CPUs that have them)
+        # always explicit: on a CPU with bfloat16, OpenVINO's own default is bf16, which moves the head maps by 0.03
+        config = {"INFERENCE_PRECISION_HINT": {"fp32": "f32"}.get(precision, precision),
                   "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
         self.compiled = _ov_core.compile_model(_ov_core.read_model(str(path)), "CPU", config)
         self.request = self.compiled.create_infer_request()
@@ -232,11 +236,51 @@ class OvRunner:
 
 RUNNERS = {"onnxruntime": OrtRunner, "openvino": OvRunner}
 SUFFIX = {"onnxruntime": ".onnx", "openvino": ".xml"}
+AUTO_CANDIDATES = tuple(RUNNERS)  # coff.model.runtime.AUTO_ORDER: "auto" resolves here only when all import
 
 
 # ---------------------------------------------------------------------------------------------- accelerator
 def _warn(key: str, message: str) -> None:
     warnings.warn(message, RuntimeWarning, stacklevel=4)
+
+
+CHOICE_ROUNDS = 7  # interleaved timed rounds when "auto" chooses a part's runtime (after two warm-up calls each)
+
+
+def cpu_name() -> str:
+    """The CPU's model name (what a measured choice of runtime is valid for)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+class TorchRunner:
+    """A part's eager torch implementation behind the runners' interface (a candidate of "auto")."""
+
+    def __init__(self, part: "Part"):
+        self.reference = part.reference
+
+    def __call__(self, arrays: list[np.ndarray]) -> list[np.ndarray]:
+        with torch.no_grad():
+            out = self.reference(*(torch.from_numpy(a) for a in arrays))
+        return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
+
+
+def time_runners(runners: dict[str, Callable], arrays: list[np.ndarray], rounds: int = CHOICE_ROUNDS) -> dict[str, float]:
+    """Median ms per runner over ``rounds`` interleaved calls (a load drift hits all alike), after two warm-ups."""
+    for runner in runners.values():
+        runner(arrays), runner(arrays)
+    ms: dict[str, list[float]] = {name: [] for name in runners}
+    for _ in range(rounds):
+        for name, runner in runners.items():
+            start = time.perf_counter()
+            runner(arrays)
+            ms[name].append(1e3 * (time.perf_counter() - start))
+    return {name: float(np.median(t)) for name, t in ms.items()}
 
 
 class Accelerator:
@@ -246,15 +290,30 @@ class Accelerator:
     cache folder, not the sessions: the copy builds its own on its first call.
     """
 
-    def __init__(self, detector: nn.Module, backend: str, cache: Path, warn: Callable[[str, str], None] = _warn):
+    def __init__(self, detector: nn.Module, backend: str, cache: Path, warn: Callable[[str, str], None] = _warn,
+                 precision: str = "fp32"):
         self.detector, self.backend, self.cache, self.warn = detector, backend, cache, warn
+        self.precision = precision
         self.parts: dict[str, Part] | None = None  # built on the first call (a copy's detector may be half-made)
         self.exports: list[str] = []  # parts exported by this accelerator (tests)
         self.loads: list[str] = []  # parts whose runner was built (from the cache or an export)
+        self.timed: list[str] = []  # parts whose runtime "auto" measured here (not read from a cached choice)
         self.lock = threading.Lock()
 
     def __getstate__(self) -> dict:
-        return {"detector": self.detector, "backend": self.backend, "cache": self.cache, "warn": self.warn}
+        return {"detector": self.detector, "backend": self.backend, "cache": self.cache, "warn": self.warn,
+                "precision": self.precision}
+
+    def describe(self) -> str:
+        """The backend in words: the runtime(s) the parts run on, and " bf16" in bfloat16."""
+        chosen = {} if self.parts is None else {n: p.backend for n, p in self.parts.items() if p.backend}
+        if self.backend != "auto" or not chosen:
+            name = self.backend
+        elif len(set(chosen.values())) == 1:
+            name = next(iter(chosen.values()))
+        else:
+            name = "auto (" + ", ".join(f"{n}: {b}" for n, b in sorted(chosen.items())) + ")"
+        return name + (" bf16" if self.precision == "bf16" else "")
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(**state)
@@ -275,22 +334,63 @@ class Accelerator:
                 return False
         return True
 
-    def runner(self, part: Part):
+    def _stem(self, part: Part, key: str) -> str:
+        H, W = self.detector.cfg.grid.map_shape
+        return f"{part.name}-{getattr(self.detector, 'model_id', 'model')}-{H}x{W}-{key[:16]}"
+
+    def load(self, part: Part, backend: str, threads: int):
+        """A runner of ``part`` on ``backend``, exporting it into the cache first when it is not there."""
+        path = self.cache / f"{self._stem(part, part_key(self.detector, part, backend))}{SUFFIX[backend]}"
+        if not path.is_file():
+            log.info("exporting the %s for %s to %s", part.name, backend, path)
+            build_artifact(part, backend, path)
+            self.exports.append(part.name)
+        self.loads.append(part.name)
+        part.path = path
+        return RUNNERS[backend](path, threads, part.input_names, part.output_names, self.precision)
+
+    def choose(self, part: Part, threads: int, arrays: list[np.ndarray]):
+        """(backend, runner) of the runtime faster on this CPU for ``part``: read from the cache, or timed."""
+        keys = {b: part_key(self.detector, part, b) for b in AUTO_CANDIDATES}
+        ident = json.dumps({"keys": keys, "cpu": cpu_name(), "threads": threads, "precision": self.precision},
+                           sort_keys=True)
+        path = self.cache / f"choice-{self._stem(part, hashlib.sha256(ident.encode()).hexdigest())}.json"
+        try:
+            backend = json.loads(path.read_text())["backend"]
+            if backend == "torch":
+                return backend, TorchRunner(part)
+            if backend in AUTO_CANDIDATES:
+                return backend, self.load(part, backend, threads)
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # no choice made yet on this CPU, or an unreadable one: time it
+        runners: dict[str, Callable] = {}
+        for b in AUTO_CANDIDATES:  # a runtime that cannot take the part leaves the others
+            try:
+                runners[b] = self.load(part, b, threads)
+            except Exception as err:
+                log.info("%s cannot run the %s: %s", b, part.name, err)
+        runners["torch"] = TorchRunner(part)  # a small part can be faster in torch than across numpy
+        ms = time_runners(runners, arrays)
+        backend = min(ms, key=ms.get)
+        self.timed.append(part.name)
+        tmp = _atomic_target(path, ".json")
+        tmp.write_text(json.dumps({"backend": backend, "median_ms": ms, "cpu": cpu_name(), "threads": threads,
+                                   "precision": self.precision}, indent=1))
+        os.replace(tmp, path)
+        log.info("the %s runs on %s here (%s)", part.name, backend, ", ".join(f"{b} {t:.1f} ms" for b, t in ms.items()))
+        return backend, runners[backend]
+
+    def runner(self, part: Part, arrays: list[np.ndarray]):
+        """The part's runner (a :class:`TorchRunner` when "auto" found torch faster), built when stale."""
         threads = torch.get_num_threads()
         fingerprint = part.current_fingerprint()
         if part.runner is not None and part.fingerprint == fingerprint and part.threads == threads:
             return part.runner
-        model_id = getattr(self.detector, "model_id", "model")
-        H, W = self.detector.cfg.grid.map_shape
-        key = part_key(self.detector, part, self.backend)
-        path = self.cache / f"{part.name}-{model_id}-{H}x{W}-{key[:16]}{SUFFIX[self.backend]}"
-        if not path.is_file():
-            log.info("exporting the %s of %s for %s to %s", part.name, model_id, self.backend, path)
-            build_artifact(part, self.backend, path)
-            self.exports.append(part.name)
-        part.runner = RUNNERS[self.backend](path, threads, part.input_names, part.output_names)
-        part.fingerprint, part.threads, part.path = fingerprint, threads, path
-        self.loads.append(part.name)
+        if self.backend == "auto":
+            part.backend, part.runner = self.choose(part, threads, arrays)
+        else:
+            part.backend, part.runner = self.backend, self.load(part, self.backend, threads)
+        part.fingerprint, part.threads = fingerprint, threads
         return part.runner
 
     def run(self, name: str, *args: Tensor) -> list[Tensor] | None:
@@ -300,15 +400,18 @@ class Accelerator:
         part = self.parts.get(name)
         if part is None or not self.eligible(part, args):
             return None
+        arrays = [a.detach().contiguous().numpy() for a in args]
         with self.lock:
             try:
-                runner = self.runner(part)
+                runner = self.runner(part, arrays)
             except Exception as err:  # an op the exporter or the runtime does not take, a read-only cache, ...
                 part.failed = True
                 self.warn(f"failed:{self.backend}:{name}", f"{self.backend} could not run the detector's {name} "
                           f"({type(err).__name__}: {err}); it runs in eager torch")
                 return None
-            outputs = runner([a.detach().contiguous().numpy() for a in args])
+            if isinstance(runner, TorchRunner):
+                return None  # eager torch, the caller's own path
+            outputs = runner(arrays)
         return [torch.from_numpy(o) for o in outputs]
 
 
@@ -339,12 +442,15 @@ class _Hooks:
         return type(codec).restore(codec, code) if out is None else out[0]
 
 
-def install(detector, backend: str, cache: Path, warn: Callable[[str, str], None] | None = None) -> Accelerator:
+def install(detector, backend: str, cache: Path, warn: Callable[[str, str], None] | None = None,
+            precision: str = "fp32") -> Accelerator:
     """Install runtime-backed callables on ``detector`` (see :func:`coff.model.runtime.accelerate`).
 
-    ``warn(key, message)`` reports a part that falls back to torch (coff.model.runtime: once per key).
+    ``backend`` is a runtime or "auto" (each part on the faster of :data:`AUTO_CANDIDATES`, timed on its
+    first call); ``warn(key, message)`` reports a part that falls back to torch (coff.model.runtime: once
+    per key).
     """
-    accelerator = Accelerator(detector, backend, cache, warn or _warn)
+    accelerator = Accelerator(detector, backend, cache, warn or _warn, precision)
     hooks = _Hooks(accelerator)
     # instance attributes shadow the class's methods; state_dict, .to() and training are untouched
     object.__setattr__(detector, "_coff_runtime", accelerator)

@@ -13,8 +13,9 @@ set of weights and grid to ONNX, cached on disk, and run by ONNX Runtime or Open
 eager torch whenever the runtime cannot stand in for it: in training mode, when a gradient is needed
 (grad enabled and an input or a weight requires it), for CUDA tensors, for an input of another shape
 or dtype than the exported one, and after the weights were changed in place until the graph has been
-rebuilt (which happens on the next call).  ``backend="auto"`` takes the fastest runtime installed,
-in the order measured by ``bench/runtime.py`` (:data:`AUTO_ORDER`); a runtime that is missing (or
+rebuilt (which happens on the next call).  ``backend="auto"`` times each part on every installed
+runtime of :data:`AUTO_ORDER` on its first call and keeps the faster on this CPU (the choice is cached
+beside the graphs); ``precision="bf16"`` runs OpenVINO in bfloat16 where the CPU has it.  A runtime that is missing (or
 fails to export / load) falls back to eager torch with one warning.
 
 This module imports neither torch nor a runtime (the command-line parsers use it); the export and
@@ -27,21 +28,28 @@ import os
 import warnings
 from pathlib import Path
 
-__all__ = ["BACKENDS", "RUNTIMES", "AUTO_ORDER", "accelerate", "add_backend_argument", "backend_of",
-           "cache_dir", "check_backend", "default_backend", "resolve_backend", "runtime_available",
-           "set_default_backend"]
+__all__ = ["BACKENDS", "RUNTIMES", "AUTO_ORDER", "PRECISIONS", "accelerate", "add_backend_argument", "backend_of",
+           "bf16_supported", "cache_dir", "check_backend", "check_precision", "default_backend", "default_precision",
+           "resolve_backend", "resolve_precision", "runtime_available", "set_default_backend", "set_default_precision"]
 
 BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 RUNTIMES = ("onnxruntime", "openvino")  # the exported-graph backends
-AUTO_ORDER = ("onnxruntime", "openvino")  # the faster first on the project's CPU (bench/runtime.py, docs/benchmarks.md)
+# The candidates of "auto", each part timed on this CPU on its first call (coff.model.export.Accelerator.choose)
+AUTO_ORDER = ("onnxruntime", "openvino")
+PRECISIONS = ("fp32", "bf16")
 
-BACKEND_HELP = ("inference backend of the detector's dense parts (extractor, wire codec, RPN + head): auto = the "
-                "fastest installed (onnxruntime, then openvino), torch = eager PyTorch; CUDA and training always "
-                "run torch, a missing runtime falls back to torch with a warning (docs/model.md)")
+BACKEND_HELP = ("inference backend of the detector's dense parts (extractor, wire codec, RPN + head): auto = per "
+                "part, whichever installed runtime is faster on this CPU (timed once, cached), torch = eager PyTorch; "
+                "CUDA and training always run torch, a missing runtime falls back to torch with a warning "
+                "(docs/model.md)")
+PRECISION_HELP = ("arithmetic of the exported graphs: fp32 agrees with torch to 1e-4; bf16 runs OpenVINO in bfloat16 "
+                  "where the CPU has it (AVX512-BF16, AMX: about 2x faster, head maps within 0.05 of f32, AP "
+                  "measured in docs/benchmarks.md), else fp32 with a warning")
 
 # What load_detector accelerates with when it is given no backend: eager torch for library use (training,
 # tests); the inference commands (coff detect, eval, node, ...) set their --backend here (coff.cli.main).
 _default_backend = "torch"
+_default_precision = "fp32"
 _warned: set[str] = set()
 
 
@@ -64,9 +72,55 @@ def default_backend() -> str:
     return _default_backend
 
 
+def check_precision(precision: str) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else a ValueError naming the choices."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown inference precision {precision!r}; choose from {', '.join(PRECISIONS)}")
+    return precision
+
+
+def set_default_precision(precision: str) -> str:
+    """Set the precision :func:`accelerate` uses when given none; returns the previous one."""
+    global _default_precision
+    previous, _default_precision = _default_precision, check_precision(precision)
+    return previous
+
+
+def default_precision() -> str:
+    """The precision :func:`accelerate` uses when given none ("fp32" unless set)."""
+    return _default_precision
+
+
 def add_backend_argument(parser, default: str = "auto") -> None:
-    """``--backend {auto,torch,onnxruntime,openvino}`` on a command that only infers."""
+    """``--backend {auto,torch,onnxruntime,openvino}`` and ``--precision {fp32,bf16}`` on a command that only infers."""
     parser.add_argument("--backend", choices=BACKENDS, default=default, help=f"{BACKEND_HELP} (default: %(default)s)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                        help=f"{PRECISION_HELP} (default: %(default)s)")
+
+
+def bf16_supported() -> bool:
+    """Whether OpenVINO imports and reports native bfloat16 on this CPU."""
+    if runtime_available("openvino") is not None:
+        return False
+    import openvino
+
+    try:
+        return "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    except Exception:  # a CPU plugin that cannot start
+        return False
+
+
+def resolve_precision(backend: str, precision: str) -> str:
+    """The precision that will run on the resolved ``backend``: bf16 needs OpenVINO on a CPU that has it."""
+    check_precision(precision)
+    if precision == "fp32" or backend == "torch":
+        return "fp32"
+    if backend == "onnxruntime":
+        raise ValueError("--precision bf16 runs on openvino (or auto); onnxruntime runs fp32 only")
+    if not bf16_supported():
+        warn_once("bf16", "this CPU (or OpenVINO) has no native bfloat16; the dense parts run in fp32")
+        return "fp32"
+    return "bf16"
 
 
 def cache_dir() -> Path:
@@ -96,42 +150,53 @@ def warn_once(key: str, message: str) -> None:
 def resolve_backend(backend: str = "auto", device=None) -> str:
     """The backend that will run: "torch", "onnxruntime" or "openvino".
 
-    ``auto`` is the first of :data:`AUTO_ORDER` that imports; a CUDA ``device`` always gives torch; a
-    requested runtime that does not import gives torch with one warning per process.
+    ``auto`` stays "auto" (each part timed on both runtimes) when both of :data:`AUTO_ORDER` import, and
+    is the one that imports otherwise; a CUDA ``device`` always gives torch; a requested runtime that
+    does not import gives torch with one warning per process.
     """
     check_backend(backend)
     if backend == "torch" or (device is not None and str(device) != "cpu" and not str(device).startswith("cpu")):
         return "torch"
-    errors = []
+    errors, found = [], []
     for name in AUTO_ORDER if backend == "auto" else (backend,):
         err = runtime_available(name)
         if err is None:
-            return name
-        errors.append(f"{name}: {type(err).__name__}: {err}")
+            found.append(name)
+        else:
+            errors.append(f"{name}: {type(err).__name__}: {err}")
+    if found:
+        return found[0] if len(found) == 1 else "auto"
     wanted = "no inference runtime (openvino, onnxruntime) is" if backend == "auto" else f"{backend} is not"
     warn_once(f"missing:{backend}", f"{wanted} installed ({'; '.join(errors)}); the detector runs in eager torch")
     return "torch"
 
 
-def accelerate(detector, backend: str | None = "auto", cache: str | Path | None = None):
+def accelerate(detector, backend: str | None = "auto", cache: str | Path | None = None, precision: str | None = None):
     """Run ``detector``'s dense parts on ``backend`` for inference (None: :func:`default_backend`).
 
     Returns the same detector, with runtime-backed ``head``, ``backbone.forward`` and (with a codec)
     ``codec.compress`` / ``codec.restore`` installed on the instance; ``backend="torch"`` removes them.
     Graphs are exported lazily, on a part's first eligible call, into ``cache`` (default
-    :func:`cache_dir`).
+    :func:`cache_dir`).  ``precision`` (None: :func:`default_precision`) is "fp32" or "bf16"
+    (:func:`resolve_precision`).
     """
     from coff.model.export import install, uninstall
 
     backend = check_backend(default_backend() if backend is None else backend)
+    precision = check_precision(default_precision() if precision is None else precision)
     uninstall(detector)
     resolved = resolve_backend(backend, detector.device)
     if resolved != "torch":
-        install(detector, resolved, Path(cache) if cache is not None else cache_dir(), warn_once)
+        install(detector, resolved, Path(cache) if cache is not None else cache_dir(), warn_once,
+                resolve_precision(resolved, precision))
     return detector
 
 
 def backend_of(detector) -> str:
-    """The backend installed on ``detector`` by :func:`accelerate` ("torch" if none)."""
+    """The backend installed on ``detector`` by :func:`accelerate` ("torch" if none).
+
+    With "auto", the runtimes its parts chose so far: "auto" before the first call, then for example
+    "openvino" or "auto (extractor: onnxruntime, head: openvino)"; " bf16" is appended in bfloat16.
+    """
     accelerator = getattr(detector, "_coff_runtime", None)
-    return "torch" if accelerator is None else accelerator.backend
+    return "torch" if accelerator is None else accelerator.describe()

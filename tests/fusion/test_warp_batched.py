@@ -1,7 +1,10 @@
-"""The batched, cached warp gives bit for bit what the per-sender warp it replaced gave (issue #27).
+"""The batched, cached warp gives what the per-sender warp it replaced gave (issue #27).
 
 ``_reference_*`` below is the implementation before the change (one float64 sampling grid per sender in
-a Python loop, ``F.pad`` of the maps on every call), kept here as the oracle.
+a Python loop, ``F.pad`` of the maps on every call), kept here as the oracle.  With autograd (training)
+the warp is bit for bit the reference; in inference the bilinear warp blends only the cells that read
+an occupied sender cell (``warp.sparse_bilinear``): the same zero cells, values within ``SPARSE_RTOL``
+of the largest (grid_sample fuses multiply-adds; measured 2.4e-7), whole-cell motions exact.
 """
 from __future__ import annotations
 
@@ -67,8 +70,20 @@ def random_motions(rng: np.random.Generator, n: int, grid: BEVGrid) -> list[np.n
     return out
 
 
+SPARSE_RTOL = 1e-6
+
+
 def bitwise_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
     return a.shape == b.shape and a.dtype == b.dtype and torch.equal(a.view(torch.int32), b.view(torch.int32))
+
+
+def warp_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """The inference warp against the reference: the same zero cells, values to float rounding."""
+    if a.shape != b.shape or a.dtype != b.dtype or not torch.equal(a == 0, b == 0):
+        return False
+    if a.numel() == 0:
+        return True
+    return float((a - b).abs().max()) <= SPARSE_RTOL * max(1.0, float(b.abs().max()))
 
 
 def sparse_maps(B: int, C: int, grid: BEVGrid, seed: int) -> torch.Tensor:
@@ -79,7 +94,7 @@ def sparse_maps(B: int, C: int, grid: BEVGrid, seed: int) -> torch.Tensor:
 
 @pytest.mark.parametrize("grid", [SMALL, AROUND], ids=["small", "around"])
 @pytest.mark.parametrize("mode", ["bilinear", "nearest"])
-def test_batched_warp_is_bit_identical_to_the_per_sender_loop(grid, mode):
+def test_batched_warp_matches_the_per_sender_loop(grid, mode):
     rng = np.random.default_rng(7)
     warp._grid_cache.clear()
     for trial in range(3):
@@ -89,7 +104,7 @@ def test_batched_warp_is_bit_identical_to_the_per_sender_loop(grid, mode):
         expected, expected_mask = _reference_warp_batch(maps, transforms, grid, mode)
         for _ in range(2):  # the second call is served from the sampling-grid cache and the kept buffer
             warped, mask = warp_batch(maps, transforms, grid, mode)
-            assert bitwise_equal(warped, expected)
+            assert (warp_equal if mode == "bilinear" else bitwise_equal)(warped, expected)
             assert torch.equal(mask, expected_mask) and mask.dtype == torch.bool
 
 
@@ -115,7 +130,7 @@ def test_repeated_and_duplicate_transforms_and_a_small_cache(monkeypatch):
         maps = sparse_maps(3, 4, SMALL, seed=100 + trial)
         expected, expected_mask = _reference_warp_batch(maps, transforms, SMALL)
         warped, mask = warp_batch(maps, transforms, SMALL)
-        assert bitwise_equal(warped, expected) and torch.equal(mask, expected_mask)
+        assert warp_equal(warped, expected) and torch.equal(mask, expected_mask)
         assert len(warp._grid_cache) <= 2
 
 
@@ -130,7 +145,7 @@ def test_callers_cannot_corrupt_the_cache_or_the_buffer():
     other = sparse_maps(3, 4, SMALL, seed=2) * 100  # a larger batch through the same kept buffer, then a smaller one
     warp_batch(other, T * 3, SMALL)
     again, again_mask = warp_batch(maps, T, SMALL)
-    assert bitwise_equal(again, expected) and torch.equal(again_mask, expected_mask)
+    assert warp_equal(again, expected) and torch.equal(again_mask, expected_mask)
 
 
 def test_inference_mode_no_grad_and_autograd_all_agree():
@@ -145,8 +160,9 @@ def test_inference_mode_no_grad_and_autograd_all_agree():
     leaf = maps.clone().requires_grad_(True)
     graded, _ = warp_batch(leaf, T, SMALL)
     graded.sum().backward()
-    for out in (inside, outside, quiet, graded.detach()):
-        assert bitwise_equal(out, expected)
+    assert bitwise_equal(graded.detach(), expected)  # training: grid_sample itself
+    for out in (inside, outside, quiet):
+        assert warp_equal(out, expected)
     assert leaf.grad is not None and leaf.grad.abs().sum() > 0
 
 
@@ -156,4 +172,19 @@ def test_other_channel_counts_and_dtypes_get_their_own_buffer():
         maps = sparse_maps(1, C, SMALL, seed=C).to(dtype)
         expected, _ = _reference_warp_batch(maps, T, SMALL)
         warped, _ = warp_batch(maps, T, SMALL)
-        assert warped.dtype == dtype and torch.equal(warped, expected)
+        assert warped.dtype == dtype and warp_equal(warped, expected)
+
+
+@pytest.mark.parametrize("fill", [0.05, 1.0], ids=["sparse", "dense"])
+def test_inference_warp_blends_only_occupied_cells_and_matches_grid_sample(fill):
+    rng = np.random.default_rng(11)
+    transforms = random_motions(rng, 4, AROUND)
+    gen = torch.Generator().manual_seed(3)
+    maps = torch.relu(torch.randn(4, 16, *AROUND.map_shape, generator=gen))
+    maps = maps * (torch.rand(4, 1, *AROUND.map_shape, generator=gen) < fill)
+    expected, expected_mask = _reference_warp_batch(maps, transforms, AROUND)
+    with torch.no_grad():
+        warped, mask = warp_batch(maps, transforms, AROUND)
+    assert warp_equal(warped, expected) and torch.equal(mask, expected_mask)
+    assert bitwise_equal(warped[1:3], expected[1:3])  # whole-cell shift, quarter turn: exact copies
+    assert float(warped.abs().sum()) > 0 and float(warped[3].abs().sum()) == 0  # no overlap: all zero

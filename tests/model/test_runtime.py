@@ -7,6 +7,7 @@ at most 1e-5 relative to their largest value, with exactly the same zero backgro
 """
 from __future__ import annotations
 
+import json
 import sys
 import warnings
 
@@ -295,3 +296,125 @@ def test_a_copy_or_pickle_of_an_accelerated_detector_runs_its_own_weights(make_d
             assert _max_diff(det.head(x).cls, before + 1.0) <= HEAD_ATOL
             assert det._coff_runtime.loads == ["head"]
         assert torch.equal(original.head(x).cls, before)
+
+
+BOTH = pytest.mark.skipif(any(runtime.runtime_available(n) is not None for n in runtime.AUTO_ORDER),
+                          reason="auto chooses between runtimes only when both are installed")
+
+
+@BOTH
+def test_auto_times_each_part_once_per_cpu_and_caches_the_choice(make_detector, tmp_path, monkeypatch):
+    x = torch.rand(1, 64, 32, 32)
+    first = accelerate(make_detector().eval(), "auto", cache=tmp_path)
+    assert backend_of(first) == "auto"  # nothing chosen before the first call
+    with torch.no_grad():
+        out, expected = first.head(x), type(first).head(first, x)
+    chosen = first._coff_runtime.parts["head"].backend
+    assert chosen in (*runtime.AUTO_ORDER, "torch") and backend_of(first) == chosen
+    assert first._coff_runtime.timed == ["head"]
+    (choice,) = tmp_path.glob("choice-head-*.json")
+    record = json.loads(choice.read_text())
+    assert record["backend"] == chosen and set(record["median_ms"]) == {*runtime.AUTO_ORDER, "torch"}
+    assert record["backend"] == min(record["median_ms"], key=record["median_ms"].get)
+    assert _max_diff(out.cls, expected.cls) <= HEAD_ATOL
+
+    other = next(b for b in runtime.AUTO_ORDER if b != chosen)  # a choice on record is obeyed, not re-timed
+    choice.write_text(json.dumps({**record, "backend": other}))
+    second = accelerate(make_detector().eval(), "auto", cache=tmp_path)
+    with torch.no_grad():
+        second.head(x)
+    assert second._coff_runtime.timed == [] and backend_of(second) == other
+
+    choice.write_text("{not json")  # an unreadable choice is measured again and rewritten
+    third = accelerate(make_detector().eval(), "auto", cache=tmp_path)
+    with torch.no_grad():
+        third.head(x)
+    assert third._coff_runtime.timed == ["head"] and json.loads(choice.read_text())["backend"] in record["median_ms"]
+
+    monkeypatch.setattr(export, "cpu_name", lambda: "another CPU")  # another CPU makes its own choice
+    fourth = accelerate(make_detector().eval(), "auto", cache=tmp_path)
+    with torch.no_grad():
+        fourth.head(x)
+    assert fourth._coff_runtime.timed == ["head"] and len(list(tmp_path.glob("choice-head-*.json"))) == 2
+
+
+@BOTH
+def test_auto_keeps_the_runtime_that_can_run_a_part(make_detector, tmp_path, monkeypatch):
+    real = export.build_artifact
+
+    def no_openvino(part, backend, path):
+        if backend == "openvino":
+            raise RuntimeError("unsupported operator")
+        real(part, backend, path)
+
+    monkeypatch.setattr(export, "build_artifact", no_openvino)
+    detector = accelerate(make_detector().eval(), "auto", cache=tmp_path)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("error")  # the other runtime takes it: no fallback warning
+        detector.head(torch.rand(1, 64, 32, 32))
+    assert backend_of(detector) in ("onnxruntime", "torch")
+    assert set(json.loads(next(tmp_path.glob("choice-head-*.json")).read_text())["median_ms"]) == {"onnxruntime", "torch"}
+
+
+@BOTH
+def test_auto_runs_torch_for_a_part_torch_does_faster(make_detector, tmp_path, monkeypatch):
+    monkeypatch.setattr(export, "time_runners", lambda runners, arrays: {b: 1.0 if b == "torch" else 2.0 for b in runners})
+    detector = accelerate(make_detector().eval(), "auto", cache=tmp_path)
+    x = torch.rand(1, 64, 32, 32)
+    with torch.no_grad():
+        out = detector.head(x)
+        assert torch.equal(out.cls, type(detector).head(detector, x).cls)  # eager torch itself
+    assert backend_of(detector) == "torch" and detector._coff_runtime.timed == ["head"]
+
+
+BF16_ATOL = 0.1  # bf16 keeps 8 bits of mantissa: the shipped head maps moved by at most 0.03 (|max| about 4)
+
+
+@pytest.mark.skipif(not runtime.bf16_supported(), reason="this CPU has no native bfloat16 in OpenVINO")
+def test_bf16_head_maps_stay_close_to_torch_and_keep_the_boxes(tmp_path, monkeypatch):
+    monkeypatch.setenv("COFF_CACHE_DIR", str(tmp_path))
+    eager = load_detector("fcooper", grid=SMALL_GRID, backend="torch")
+    fast = accelerate(load_detector("fcooper", grid=SMALL_GRID, backend="torch"), "openvino", precision="bf16")
+    assert backend_of(fast) == "openvino bf16"
+    with torch.no_grad():
+        maps = eager.encode_batch([_cloud(2, 6000)])
+        out, out_bf = eager.head(maps), fast.head(maps)
+        dets, dets_bf = (d.decode(o, score_threshold=0.05)[0] for d, o in ((eager, out), (fast, out_bf)))
+    diffs = {n: _max_diff(getattr(out_bf, n), getattr(out, n)) for n in ("cls", "reg", "dir")}
+    assert all(d <= BF16_ATOL for d in diffs.values()), diffs
+    assert max(diffs.values()) > 1e-4  # it did run in bf16, not f32
+    assert len(dets.boxes) >= 10 and abs(len(dets_bf.boxes) - len(dets.boxes)) <= 2  # measured: 67 and 67
+    np.testing.assert_allclose(dets_bf.scores[:10], dets.scores[:10], atol=0.02)  # measured: within 0.003
+    np.testing.assert_allclose(dets_bf.boxes[:10, :2], dets.boxes[:10, :2], atol=0.2)
+
+
+def test_bf16_is_refused_on_onnxruntime_and_checked_by_name(make_detector):
+    if runtime.runtime_available("onnxruntime") is not None:
+        pytest.skip("onnxruntime is not installed")
+    with pytest.raises(ValueError, match="bf16 runs on openvino"):
+        accelerate(make_detector().eval(), "onnxruntime", precision="bf16")
+    with pytest.raises(ValueError, match="unknown inference precision 'fp8'"):
+        runtime.set_default_precision("fp8")
+    assert runtime.resolve_precision("torch", "bf16") == "fp32"
+
+
+def test_bf16_without_cpu_support_runs_f32_with_a_warning(make_detector, tmp_path, monkeypatch):
+    if runtime.runtime_available("openvino") is not None:
+        pytest.skip("openvino is not installed")
+    monkeypatch.setattr(runtime, "bf16_supported", lambda: False)
+    monkeypatch.setattr(runtime, "_warned", set())
+    with pytest.warns(RuntimeWarning, match="no native bfloat16"):
+        detector = accelerate(make_detector().eval(), "openvino", cache=tmp_path, precision="bf16")
+    assert backend_of(detector) == "openvino"
+
+
+def test_commands_take_precision_and_restore_the_default(monkeypatch):
+    from coff.cli import build_parser, main
+
+    assert build_parser().parse_args(["eval", "--data", "d"]).precision == "fp32"
+    seen = []
+    real = build_parser
+    monkeypatch.setattr("coff.cli.build_parser", lambda: _with_func(
+        real(), "detect", lambda args: seen.append(runtime.default_precision()) or 0))
+    assert main(["detect", "--data", "d", "--out", "o", "--precision", "bf16"]) == 0
+    assert seen == ["bf16"] and runtime.default_precision() == "fp32"
