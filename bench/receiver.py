@@ -67,7 +67,7 @@ from coff.fusion.defence import DefenceConfig
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import matrix_to_pose
 from coff.model.detector import load_detector
-from coff.model.runtime import BACKENDS, PRECISIONS, accelerate, backend_of, resolve_backend
+from coff.model.runtime import BACKENDS, PRECISIONS, accelerate, backend_of, keep_freed_memory, resolve_backend
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
 from coff.v2v.keys import TrustStore, generate_private_key
 from coff.v2v.link import LinkModel, arrival_times
@@ -297,6 +297,9 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
                              "and the fastest installed runtime, interleaved in the same run (default)")
     parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
                         help="the runtimes' arithmetic (coff.model.runtime; bf16: OpenVINO in bfloat16); torch is fp32")
+    parser.add_argument("--malloc", choices=("tuned", "default"), default="tuned",
+                        help="tuned: glibc keeps freed maps for reuse, as every inference command does "
+                             "(coff.model.runtime.keep_freed_memory); default: glibc's own settings")
     parser.add_argument("--grid", choices=("weights", "360"), default="weights",
                         help="weights: the grid the weights were trained on; 360: widen a front grid to x in "
                              "[-70.4, 70.4] m (the issue #27 targets are on the 360-degree grid)")
@@ -325,6 +328,8 @@ def main() -> None:
     args = parser.parse_args()
     args.message = sender_message(args.encoding, args.compression, args.select)
     torch.set_num_threads(args.threads)
+    if args.malloc == "tuned":
+        keep_freed_memory()
     backends = bench_backends(args.backend, args.precision)
     dataset = OPV2VDataset(args.data, args.split)
     scenario = dataset.scenarios()[0]
@@ -334,7 +339,8 @@ def main() -> None:
     print(f"{len(frames)} frames of {scenario} x {args.repeats}, {len(frames[0].senders)} senders available, "
           f"torch {args.threads} threads, verify {where} the own encode, "
           f"message {args.message.name}, weights {args.weights or 'the node default of each fusion'}, "
-          f"defence {args.defence}, backend {args.backend} ({', '.join(backends)}), commit {_commit()}")
+          f"defence {args.defence}, backend {args.backend} ({', '.join(backends)}), malloc {args.malloc}, "
+          f"commit {_commit()}")
     print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs\n")
     print("median / p90 ms per frame; dense parts = extractor + codec restore + RPN+head\n")
     print("| fusion | senders | backend | " + " | ".join(HEADINGS) + " |")

@@ -47,7 +47,7 @@ from receiver import (DenseTimer, add_backend_arguments, _commit, _load, bench_b
 
 from coff.data.opv2v import OPV2VDataset  # noqa: E402
 from coff.geometry.transforms import matrix_to_pose  # noqa: E402
-from coff.model.runtime import backend_of  # noqa: E402
+from coff.model.runtime import backend_of, keep_freed_memory  # noqa: E402
 from coff.v2v.keys import generate_private_key  # noqa: E402
 from coff.v2v.message import DEFAULT_COMPRESSION, encode_message  # noqa: E402
 from coff.v2v.nodes import _encode  # noqa: E402
@@ -121,6 +121,8 @@ def main() -> None:
     args = parser.parse_args()
     args.message = sender_message(args.encoding, args.compression, args.select)
     torch.set_num_threads(args.threads)
+    if args.malloc == "tuned":
+        keep_freed_memory()
     backends = bench_backends(args.backend, args.precision)
     dataset = OPV2VDataset(args.data, args.split)
     scenario = dataset.scenarios()[0]
@@ -129,7 +131,7 @@ def main() -> None:
     load = os.getloadavg()
     print(f"{len(frames)} frames of {scenario}, {len(agents)} sender clouds x {args.repeats}, torch {args.threads} "
           f"threads, message {args.message.name}, weights {args.weights or 'the node default of each fusion'}, "
-          f"backend {args.backend} ({', '.join(backends)}), commit {_commit()}")
+          f"backend {args.backend} ({', '.join(backends)}), malloc {args.malloc}, commit {_commit()}")
     print(f"load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs\n")
     print("median / p90 ms per sender frame; dense parts = extractor + codec + selection\n")
     print("| fusion | backend | " + " | ".join(TITLES) + " | bytes/message (mean) |")

@@ -47,6 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     before = warnings.formatwarning
     warnings.formatwarning = lambda message, *_: f"coff {args.command}: warning: {one_line(str(message))}\n"
     inference = getattr(args, "backend", None) is not None  # coff train's --precision is its own
+    if inference:
+        from coff.model.runtime import keep_freed_memory
+
+        keep_freed_memory()
     backend = _set_backend(getattr(args, "backend", None), getattr(args, "precision", None) if inference else None)
     try:
         return int(args.func(args) or 0)

@@ -43,6 +43,10 @@ GRID = BEVGrid(x_range=(0.0, 25.6), y_range=(-12.8, 12.8), z_range=(-3.0, 1.0), 
 TIMINGS = ("seconds", "ms_per_sender")  # wall-clock numbers: never equal twice
 GOLDEN_METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff")
 GOLDEN_S_MODES = ("per_channel", "mean_l2")
+# Values computed in float32 (the warp, S) move by ~1e-7 when a summation order changes (the inference
+# warp and S of issue #27 blend and sum only the occupied cells); counts, AP and recall do not move at
+# all unless a box changes, which moves them by far more than this.
+FLOAT_RTOL = 1e-6
 # KITTI-like camera along LiDAR +x: u = 621 - 700 y / x, v = 187.5 - 700 z / x, depth = x.
 PROJECTION = np.array([[621.0, -700.0, 0.0, 0.0], [187.5, 0.0, -700.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
 
@@ -143,7 +147,7 @@ def without_timings(doc):
 
 
 def differences(got, want, path: str = "") -> list[str]:
-    """Where two JSON documents differ; floats to 1e-9 relative (the same numbers, computed again)."""
+    """Where two JSON documents differ; floats to FLOAT_RTOL relative (the same numbers, computed again)."""
     if isinstance(want, dict) and isinstance(got, dict):
         out = [f"{path}/{k}: missing" for k in want if k not in got]
         out += [f"{path}/{k}: unexpected" for k in got if k not in want]
@@ -153,7 +157,7 @@ def differences(got, want, path: str = "") -> list[str]:
             return [f"{path}: {len(got)} items, golden {len(want)}"]
         return [d for k, (g, w) in enumerate(zip(got, want)) for d in differences(g, w, f"{path}[{k}]")]
     if isinstance(want, float) and isinstance(got, (int, float)) and not isinstance(got, bool):
-        return [] if math.isclose(got, want, rel_tol=1e-9, abs_tol=1e-12) else [f"{path}: {got!r} != golden {want!r}"]
+        return [] if math.isclose(got, want, rel_tol=FLOAT_RTOL, abs_tol=1e-12) else [f"{path}: {got!r} != golden {want!r}"]
     return [] if got == want and type(got) is type(want) else [f"{path}: {got!r} != golden {want!r}"]
 
 

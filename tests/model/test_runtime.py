@@ -418,3 +418,18 @@ def test_commands_take_precision_and_restore_the_default(monkeypatch):
         real(), "detect", lambda args: seen.append(runtime.default_precision()) or 0))
     assert main(["detect", "--data", "d", "--out", "o", "--precision", "bf16"]) == 0
     assert seen == ["bf16"] and runtime.default_precision() == "fp32"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_inference_commands_keep_freed_memory_and_training_does_not(monkeypatch):
+    from coff.cli import build_parser, main
+
+    calls = []
+    monkeypatch.setattr(runtime, "keep_freed_memory", lambda: calls.append(1) or True)
+    real = build_parser
+    monkeypatch.setattr("coff.cli.build_parser", lambda: _with_func(_with_func(real(), "detect", lambda a: 0),
+                                                                    "train", lambda a: 0))
+    assert main(["detect", "--data", "d", "--out", "o"]) == 0 and calls == [1]
+    assert main(["train", "--data", "d", "--out", "o"]) == 0 and calls == [1]
+    monkeypatch.undo()
+    assert runtime.keep_freed_memory() is True and runtime.keep_freed_memory() is True  # glibc takes it, twice
