@@ -72,6 +72,10 @@ def _add_reproduce(subparsers) -> None:
     p.set_defaults(func=cmd_reproduce)
 
 
+# coff.eval.robustness.SWEEPS' names, here so that the parser imports no torch (a test keeps them equal)
+ROBUSTNESS_SWEEPS = ("pose_noise", "pose_bias", "delay", "loss", "attack")
+
+
 def _add_robustness(subparsers) -> None:
     p = subparsers.add_parser("robustness", help="AP against pose error, delay, loss, mixed sensors and attacks, "
                                                   "with and without the defence -> OUT/robustness.md")
@@ -83,6 +87,8 @@ def _add_robustness(subparsers) -> None:
     p.add_argument("--scenarios-per-row", type=int, default=2, help="simulated scenes per scenario kind")
     p.add_argument("--frames", type=int, default=5, help="frames per simulated scene (the first 3 are history)")
     p.add_argument("--no-mixed-sensors", action="store_true", help="skip the VLP-16 / HDL-64 mixes (4 more sets)")
+    p.add_argument("--sweeps", nargs="+", choices=ROBUSTNESS_SWEEPS, default=list(ROBUSTNESS_SWEEPS),
+                   help="which sweeps to run (default: all; the attack sweep's white-box PGD is the slow one)")
     p.add_argument("--seed", type=int, default=0, help="seed of every perturbation")
     _add_pose_correction(p)
     add_dataset_arguments(p)
@@ -343,7 +349,7 @@ def cmd_robustness(args) -> int:
     from coff.eval.demo_data import make_demo_data
     from coff.eval.protocols import load_weight_set
     from coff.model.device import resolve_device
-    from coff.eval.robustness import mixed_sensor_rows, run_sweeps, write_robustness_report
+    from coff.eval.robustness import SWEEPS, mixed_sensor_rows, run_sweeps, write_robustness_report
     from coff.fusion.defence import DefenceConfig
 
     start = time.perf_counter()
@@ -362,6 +368,7 @@ def cmd_robustness(args) -> int:
                                                         (("out", args.out), ("seed", args.seed)))}
     dataset = open_dataset(data, args.split, format=args.format, ego=args.ego)
     results = run_sweeps(dataset, weight_set, args.out, cfg, fusion_cfg, context, seed=args.seed,
+                         sweeps={name: SWEEPS[name] for name in args.sweeps},
                          defence=DefenceConfig(correct_pose=args.pose_correction == "on"), max_frames=args.max_frames)
     if args.data is None and not args.no_mixed_sensors:
         results["sweeps"]["mixed_sensors"] = mixed_sensor_rows(args.out / "mixed", args.sim_seed, args.scenarios_per_row,

@@ -276,3 +276,26 @@ def test_robustness_report_and_targets(tmp_path):
     text = path.read_text()
     assert "| 0.6 m / 0.6 deg | 30.0 | 25.0 / 20.0 |" in text and (tmp_path / "robustness_pose_noise.png").exists()
     assert "| **no** |" in text
+
+
+def test_robustness_command_names_every_sweep_and_runs_only_the_chosen(monkeypatch, tmp_path):
+    from coff.cli import build_parser
+    from coff.eval import commands, robustness
+
+    assert commands.ROBUSTNESS_SWEEPS == tuple(robustness.SWEEPS)
+    args = build_parser().parse_args(["robustness", "--out", str(tmp_path), "--sweeps", "attack", "delay"])
+    assert args.sweeps == ["attack", "delay"]
+    assert build_parser().parse_args(["robustness"]).sweeps == list(robustness.SWEEPS)
+    seen = {}
+
+    def fake_run_sweeps(dataset, weight_set, out, cfg, fusion_cfg, context, sweeps, **kw):
+        seen.update(sweeps)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(robustness, "run_sweeps", fake_run_sweeps)
+    monkeypatch.setattr("coff.eval.demo_data.make_demo_data", lambda *a, **k: None)
+    monkeypatch.setattr("coff.data.datasets.open_dataset", lambda *a, **k: None)
+    monkeypatch.setattr("coff.eval.protocols.load_weight_set", lambda *a, **k: (None, {}))
+    with pytest.raises(SystemExit):
+        commands.cmd_robustness(args)
+    assert list(seen) == ["attack", "delay"] and seen["attack"] == robustness.SWEEPS["attack"]
