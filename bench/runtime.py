@@ -36,7 +36,8 @@ import torch
 
 from coff.geometry.grid import BEVGrid
 from coff.model.detector import load_detector
-from coff.model.runtime import accelerate, backend_of, bf16_supported, cache_dir, resolve_backend, runtime_available
+from coff.model.runtime import (accelerate, backend_of, bf16_supported, cache_dir, keep_freed_memory, resolve_backend,
+                                runtime_available)
 
 GRID_360 = BEVGrid(x_range=(-70.4, 70.4), y_range=(-40.0, 40.0), z_range=(-3.0, 1.0), cell=0.4, stride=2)
 RUNTIME_VARIANTS = {"onnxruntime": ("onnxruntime", "fp32"), "openvino": ("openvino", "fp32"),
@@ -177,8 +178,12 @@ def main(argv=None) -> int:
     parser.add_argument("--fresh-cache", action="store_true",
                         help="export into a temporary folder (first call = export + load) instead of the cache "
                              f"({cache_dir()})")
+    parser.add_argument("--malloc", choices=("tuned", "default"), default="tuned",
+                        help="tuned: glibc keeps freed maps for reuse, as every inference command does")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.malloc == "tuned":
+        keep_freed_memory()
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) if args.fresh_cache else cache_dir()
         rows = []
@@ -189,6 +194,7 @@ def main(argv=None) -> int:
             rows += bench_grid(label, detector, args, cache)
     load = " ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"bench/runtime.py --weights {args.weights} --threads {args.threads} --repeats {args.repeats} "
+          f"--malloc {args.malloc} "
           f"(torch {torch.__version__}; load average {load})")
     print(table(rows))
     return 0

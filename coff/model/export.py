@@ -244,7 +244,14 @@ def _warn(key: str, message: str) -> None:
     warnings.warn(message, RuntimeWarning, stacklevel=4)
 
 
+CHOICE_FORMAT = 2  # bump when how "auto" times its candidates changes (2: after a torch op)
 CHOICE_ROUNDS = 7  # interleaved timed rounds when "auto" chooses a part's runtime (after two warm-up calls each)
+
+
+def malloc_tuned() -> bool:
+    from coff.model import runtime
+
+    return runtime._malloc_tuned
 
 
 def cpu_name() -> str:
@@ -270,13 +277,33 @@ class TorchRunner:
         return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
 
 
+_WAKE = None
+
+
+def wake_torch() -> None:
+    """One small parallel torch op, as the pipeline runs between its dense parts.
+
+    After it torch's OpenMP threads keep spinning for a while (GNU OpenMP's default wait policy), and
+    a runtime's threads that start then share the cores with them: OpenVINO's RPN + head took 32 ms
+    after a torch op against 23 ms alone (12.8 -> 17.8 ms in bf16; no change with
+    ``OMP_WAIT_POLICY=PASSIVE``).  Timing each candidate after it makes "auto" choose for the pipeline.
+    """
+    global _WAKE
+    if _WAKE is None:
+        _WAKE = torch.zeros(1 << 20)
+    with torch.no_grad():
+        _WAKE.add_(1.0)
+
+
 def time_runners(runners: dict[str, Callable], arrays: list[np.ndarray], rounds: int = CHOICE_ROUNDS) -> dict[str, float]:
-    """Median ms per runner over ``rounds`` interleaved calls (a load drift hits all alike), after two warm-ups."""
+    """Median ms per runner over ``rounds`` interleaved calls (a load drift hits all alike), after two warm-ups;
+    each call right after :func:`wake_torch`, as in the pipeline."""
     for runner in runners.values():
         runner(arrays), runner(arrays)
     ms: dict[str, list[float]] = {name: [] for name in runners}
     for _ in range(rounds):
         for name, runner in runners.items():
+            wake_torch()
             start = time.perf_counter()
             runner(arrays)
             ms[name].append(1e3 * (time.perf_counter() - start))
@@ -352,8 +379,10 @@ class Accelerator:
     def choose(self, part: Part, threads: int, arrays: list[np.ndarray]):
         """(backend, runner) of the runtime faster on this CPU for ``part``: read from the cache, or timed."""
         keys = {b: part_key(self.detector, part, b) for b in AUTO_CANDIDATES}
-        ident = json.dumps({"keys": keys, "cpu": cpu_name(), "threads": threads, "precision": self.precision},
-                           sort_keys=True)
+        # glibc reusing freed maps (coff.model.runtime.keep_freed_memory) makes torch's parts much faster
+        ident = json.dumps({"keys": keys, "cpu": cpu_name(), "threads": threads, "precision": self.precision,
+                            "malloc_tuned": malloc_tuned(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
+                            "choice": CHOICE_FORMAT}, sort_keys=True)
         path = self.cache / f"choice-{self._stem(part, hashlib.sha256(ident.encode()).hexdigest())}.json"
         try:
             backend = json.loads(path.read_text())["backend"]
@@ -375,7 +404,7 @@ class Accelerator:
         self.timed.append(part.name)
         tmp = _atomic_target(path, ".json")
         tmp.write_text(json.dumps({"backend": backend, "median_ms": ms, "cpu": cpu_name(), "threads": threads,
-                                   "precision": self.precision}, indent=1))
+                                   "precision": self.precision, "malloc_tuned": malloc_tuned()}, indent=1))
         os.replace(tmp, path)
         log.info("the %s runs on %s here (%s)", part.name, backend, ", ".join(f"{b} {t:.1f} ms" for b, t in ms.items()))
         return backend, runners[backend]
@@ -400,6 +429,9 @@ class Accelerator:
         part = self.parts.get(name)
         if part is None or not self.eligible(part, args):
             return None
+        if isinstance(part.runner, TorchRunner) and part.threads == torch.get_num_threads() \
+                and part.fingerprint == part.current_fingerprint():
+            return None  # "auto" chose torch for this part: the caller's own path, at no cost
         arrays = [a.detach().contiguous().numpy() for a in args]
         with self.lock:
             try:
