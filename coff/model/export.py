@@ -244,7 +244,11 @@ def _warn(key: str, message: str) -> None:
     warnings.warn(message, RuntimeWarning, stacklevel=4)
 
 
-CHOICE_FORMAT = 2  # bump when how "auto" times its candidates changes (2: after a torch op)
+CHOICE_FORMAT = 3  # bump when how "auto" chooses changes (2: timed after a torch op; 3: RUNTIME_MARGIN)
+# A runtime must beat eager torch by this factor to be chosen: timed alone, even after a torch op, the
+# runtimes looked faster than they ran in the pipeline (coff eval of 81 frames: auto fp32 152.6 s against
+# torch's 131.6 s with the plain fastest), and ties went either way with the host's load.
+RUNTIME_MARGIN = 1.2
 CHOICE_ROUNDS = 7  # interleaved timed rounds when "auto" chooses a part's runtime (after two warm-up calls each)
 
 
@@ -400,7 +404,8 @@ class Accelerator:
                 log.info("%s cannot run the %s: %s", b, part.name, err)
         runners["torch"] = TorchRunner(part)  # a small part can be faster in torch than across numpy
         ms = time_runners(runners, arrays)
-        backend = min(ms, key=ms.get)
+        fastest = min((b for b in ms if b != "torch"), key=ms.get, default="torch")
+        backend = fastest if ms[fastest] * RUNTIME_MARGIN <= ms["torch"] else "torch"
         self.timed.append(part.name)
         tmp = _atomic_target(path, ".json")
         tmp.write_text(json.dumps({"backend": backend, "median_ms": ms, "cpu": cpu_name(), "threads": threads,

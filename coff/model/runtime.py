@@ -39,12 +39,13 @@ AUTO_ORDER = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "bf16")
 
 BACKEND_HELP = ("inference backend of the detector's dense parts (extractor, wire codec, RPN + head): auto = per "
-                "part, whichever installed runtime is faster on this CPU (timed once, cached), torch = eager PyTorch; "
+                "part, an installed runtime where it is 1.2x faster than torch on this CPU (timed once, cached), "
+                "else torch; torch = eager PyTorch; "
                 "CUDA and training always run torch, a missing runtime falls back to torch with a warning "
                 "(docs/model.md)")
 PRECISION_HELP = ("arithmetic of the exported graphs: fp32 agrees with torch to 1e-4; bf16 runs OpenVINO in bfloat16 "
-                  "where the CPU has it (AVX512-BF16, AMX: about 2x faster, head maps within 0.05 of f32, AP "
-                  "measured in docs/benchmarks.md), else fp32 with a warning")
+                  "where the CPU has it (AVX512-BF16, AMX: the RPN + head about 1.8x faster, head maps within 0.05 "
+                  "of fp32, held-out AP within 0.13 point), else fp32 with a warning")
 
 # What load_detector accelerates with when it is given no backend: eager torch for library use (training,
 # tests); the inference commands (coff detect, eval, node, ...) set their --backend here (coff.cli.main).

@@ -315,7 +315,9 @@ def test_auto_times_each_part_once_per_cpu_and_caches_the_choice(make_detector, 
     (choice,) = tmp_path.glob("choice-head-*.json")
     record = json.loads(choice.read_text())
     assert record["backend"] == chosen and set(record["median_ms"]) == {*runtime.AUTO_ORDER, "torch"}
-    assert record["backend"] == min(record["median_ms"], key=record["median_ms"].get)
+    ms = record["median_ms"]
+    fastest = min((b for b in ms if b != "torch"), key=ms.get)
+    assert record["backend"] == (fastest if ms[fastest] * export.RUNTIME_MARGIN <= ms["torch"] else "torch")
     assert _max_diff(out.cls, expected.cls) <= HEAD_ATOL
 
     other = next(b for b in runtime.AUTO_ORDER if b != chosen)  # a choice on record is obeyed, not re-timed
@@ -354,6 +356,17 @@ def test_auto_keeps_the_runtime_that_can_run_a_part(make_detector, tmp_path, mon
         detector.head(torch.rand(1, 64, 32, 32))
     assert backend_of(detector) in ("onnxruntime", "torch")
     assert set(json.loads(next(tmp_path.glob("choice-head-*.json")).read_text())["median_ms"]) == {"onnxruntime", "torch"}
+
+
+@BOTH
+@pytest.mark.parametrize("openvino_ms, chosen", [(0.9, "torch"), (0.8, "openvino")])
+def test_a_runtime_must_beat_torch_by_the_margin(make_detector, tmp_path, monkeypatch, openvino_ms, chosen):
+    times = {"torch": 1.0, "onnxruntime": 0.95, "openvino": openvino_ms}  # margin 1.2: 0.9 ties, 0.8 wins
+    monkeypatch.setattr(export, "time_runners", lambda runners, arrays: {b: times[b] for b in runners})
+    detector = accelerate(make_detector().eval(), "auto", cache=tmp_path)
+    with torch.no_grad():
+        detector.head(torch.rand(1, 64, 32, 32))
+    assert backend_of(detector) == chosen
 
 
 @BOTH
