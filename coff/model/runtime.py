@@ -66,8 +66,8 @@ def keep_freed_memory() -> bool:
 
     Every inference stage makes maps of 9 MB or more (warp, fusion, head); glibc serves each from
     its own mmap and returns it at free, so the next one page-faults all its pages again.  With the
-    mmap threshold at its maximum and a high trim threshold, freed maps are reused: CoFF's fusion of
-    three senders 31-34 -> 16-20 ms, the receiver's own work 15-35 % less (docs/benchmarks.md).  The
+    mmap threshold at its maximum and a high trim threshold, freed maps are reused: the receiver's
+    own work 30-40 % less on a 2-vCPU AVX-512 machine (docs/benchmarks.md).  The
     cost is up to TRIM_THRESHOLD of freed memory kept by the process.  Inference commands call it
     (coff.cli); training does not.  A no-op off glibc.
     """
@@ -87,11 +87,20 @@ def keep_freed_memory() -> bool:
     return ok
 
 
+def _one_of(value: str, choices: tuple[str, ...], what: str) -> str:
+    if value not in choices:
+        raise ValueError(f"unknown inference {what} {value!r}; choose from {', '.join(choices)}")
+    return value
+
+
 def check_backend(backend: str) -> str:
     """``backend`` if it is one of :data:`BACKENDS`, else a ValueError naming the choices."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown inference backend {backend!r}; choose from {', '.join(BACKENDS)}")
-    return backend
+    return _one_of(backend, BACKENDS, "backend")
+
+
+def check_precision(precision: str) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else a ValueError naming the choices."""
+    return _one_of(precision, PRECISIONS, "precision")
 
 
 def set_default_backend(backend: str) -> str:
@@ -101,23 +110,16 @@ def set_default_backend(backend: str) -> str:
     return previous
 
 
-def default_backend() -> str:
-    """The backend :func:`coff.model.detector.load_detector` uses when given none ("torch" unless set)."""
-    return _default_backend
-
-
-def check_precision(precision: str) -> str:
-    """``precision`` if it is one of :data:`PRECISIONS`, else a ValueError naming the choices."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"unknown inference precision {precision!r}; choose from {', '.join(PRECISIONS)}")
-    return precision
-
-
 def set_default_precision(precision: str) -> str:
     """Set the precision :func:`accelerate` uses when given none; returns the previous one."""
     global _default_precision
     previous, _default_precision = _default_precision, check_precision(precision)
     return previous
+
+
+def default_backend() -> str:
+    """The backend :func:`coff.model.detector.load_detector` uses when given none ("torch" unless set)."""
+    return _default_backend
 
 
 def default_precision() -> str:
