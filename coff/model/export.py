@@ -36,6 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from coff.model.head import HeadOutput
+from coff.model.memory import malloc_tuned
 
 log = logging.getLogger(__name__)
 
@@ -250,12 +251,6 @@ CHOICE_FORMAT = 3  # bump when how "auto" chooses changes (2: timed after a torc
 # torch's 131.6 s with the plain fastest), and ties went either way with the host's load.
 RUNTIME_MARGIN = 1.2
 CHOICE_ROUNDS = 7  # interleaved timed rounds when "auto" chooses a part's runtime (after two warm-up calls each)
-
-
-def malloc_tuned() -> bool:
-    from coff.model import runtime
-
-    return runtime._malloc_tuned
 
 
 def cpu_name() -> str:

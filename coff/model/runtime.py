@@ -28,9 +28,12 @@ import os
 import warnings
 from pathlib import Path
 
-__all__ = ["keep_freed_memory", "BACKENDS", "RUNTIMES", "AUTO_ORDER", "PRECISIONS", "accelerate", "add_backend_argument", "backend_of",
+from coff.model.memory import keep_freed_memory
+
+__all__ = ["BACKENDS", "RUNTIMES", "AUTO_ORDER", "PRECISIONS", "accelerate", "add_backend_argument", "backend_of",
            "bf16_supported", "cache_dir", "check_backend", "check_precision", "default_backend", "default_precision",
-           "resolve_backend", "resolve_precision", "runtime_available", "set_default_backend", "set_default_precision"]
+           "keep_freed_memory", "resolve_backend", "resolve_precision", "runtime_available", "set_default_backend",
+           "set_default_precision"]
 
 BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 RUNTIMES = ("onnxruntime", "openvino")  # the exported-graph backends
@@ -52,39 +55,6 @@ PRECISION_HELP = ("arithmetic of the exported graphs: fp32 agrees with torch to 
 _default_backend = "torch"
 _default_precision = "fp32"
 _warned: set[str] = set()
-
-
-# glibc's mallopt parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-MMAP_THRESHOLD = 32 << 20  # glibc's largest: blocks up to 32 MiB come from the heap (a 360° map is 9 MB)
-TRIM_THRESHOLD = 512 << 20  # freed heap memory kept for reuse up to 512 MiB
-_malloc_tuned = False
-
-
-def keep_freed_memory() -> bool:
-    """Let glibc reuse freed feature maps instead of mapping fresh pages for each (True if it took).
-
-    Every inference stage makes maps of 9 MB or more (warp, fusion, head); glibc serves each from
-    its own mmap and returns it at free, so the next one page-faults all its pages again.  With the
-    mmap threshold at its maximum and a high trim threshold, freed maps are reused: the receiver's
-    own work 30-40 % less on a 2-vCPU AVX-512 machine (docs/benchmarks.md).  The
-    cost is up to TRIM_THRESHOLD of freed memory kept by the process.  Inference commands call it
-    (coff.cli); training does not.  A no-op off glibc.
-    """
-    global _malloc_tuned
-    if _malloc_tuned:
-        return True
-    try:
-        import ctypes
-        import ctypes.util
-
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(libc.mallopt(_M_TRIM_THRESHOLD,
-                                                                                         TRIM_THRESHOLD))
-    except (OSError, AttributeError):  # not glibc (macOS, musl, Windows)
-        return False
-    _malloc_tuned = ok
-    return ok
 
 
 def _one_of(value: str, choices: tuple[str, ...], what: str) -> str:
