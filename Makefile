@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/sim.py
 	$(BIN)/python bench/detector.py --data $(BENCH_DATA) --split test
 	$(BIN)/python bench/fusion.py --weights default
+	$(BIN)/python bench/fusion_paths.py --threads 2 --repeats 15
 	$(BIN)/python bench/v2v.py --data $(BENCH_DATA) --split test --frames 4
 	$(BIN)/python bench/encoding_ap.py --data $(BENCH_DATA) --split test
 	$(BIN)/python bench/runtime.py --threads 2 --repeats 15
