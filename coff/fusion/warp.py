@@ -210,8 +210,8 @@ def _sparse_path(sender_maps: Tensor) -> bool:
 def _bilinear_taps(sample: Tensor, padded_hw: tuple[int, int]):
     """The four (col, row, weight) taps of every receiver cell, each (B, H, W) float32, as grid_sample takes them.
 
-    The same float32 operations as ``grid_sample(align_corners=False)`` (unnormalise, floor, the
-    products of the distances), so the blend is the same to the last bits.
+    The same float32 formula as ``grid_sample(align_corners=False)`` (unnormalise, floor, the products
+    of the distances); grid_sample fuses multiply-adds, so the blends agree to float rounding (~2e-7).
     """
     Hp, Wp = padded_hw
     ix = ((sample[..., 0] + 1) * Wp - 1) / 2

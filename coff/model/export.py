@@ -18,6 +18,7 @@ changed grid or weights changed in place (training, ``load_state_dict``) give a 
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -90,6 +91,10 @@ class Part:
     def current_fingerprint(self) -> tuple:
         # _version counts in-place writes (optimiser steps, load_state_dict, BatchNorm statistics)
         return tuple((id(t), t.data_ptr(), _version(t)) for t in self.tensors())
+
+    def fresh(self, threads: int) -> bool:
+        """Whether the runner was built for the current weights and thread count."""
+        return self.runner is not None and self.threads == threads and self.fingerprint == self.current_fingerprint()
 
 
 def _version(t: Tensor) -> int:
@@ -194,6 +199,7 @@ def build_artifact(part: Part, backend: str, path: Path) -> None:
 # ---------------------------------------------------------------------------------------------- runners
 class OrtRunner:
     def __init__(self, path: Path, threads: int, input_names, output_names, precision: str = "fp32"):
+        # precision: always fp32 here (coff.model.runtime.resolve_precision refuses bf16 on onnxruntime)
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -235,9 +241,8 @@ class OvRunner:
         return [np.array(self.request.get_output_tensor(i).data, copy=True) for i in range(self.outputs)]
 
 
-RUNNERS = {"onnxruntime": OrtRunner, "openvino": OvRunner}
+RUNNERS = {"onnxruntime": OrtRunner, "openvino": OvRunner}  # the runtimes of coff.model.runtime.AUTO_ORDER
 SUFFIX = {"onnxruntime": ".onnx", "openvino": ".xml"}
-AUTO_CANDIDATES = tuple(RUNNERS)  # coff.model.runtime.AUTO_ORDER: "auto" resolves here only when all import
 
 
 # ---------------------------------------------------------------------------------------------- accelerator
@@ -253,6 +258,7 @@ RUNTIME_MARGIN = 1.2
 CHOICE_ROUNDS = 7  # interleaved timed rounds when "auto" chooses a part's runtime (after two warm-up calls each)
 
 
+@functools.cache
 def cpu_name() -> str:
     """The CPU's model name (what a measured choice of runtime is valid for)."""
     try:
@@ -298,7 +304,8 @@ def time_runners(runners: dict[str, Callable], arrays: list[np.ndarray], rounds:
     """Median ms per runner over ``rounds`` interleaved calls (a load drift hits all alike), after two warm-ups;
     each call right after :func:`wake_torch`, as in the pipeline."""
     for runner in runners.values():
-        runner(arrays), runner(arrays)
+        for _ in range(2):
+            runner(arrays)
     ms: dict[str, list[float]] = {name: [] for name in runners}
     for _ in range(rounds):
         for name, runner in runners.items():
@@ -377,22 +384,22 @@ class Accelerator:
 
     def choose(self, part: Part, threads: int, arrays: list[np.ndarray]):
         """(backend, runner) of the runtime faster on this CPU for ``part``: read from the cache, or timed."""
-        keys = {b: part_key(self.detector, part, b) for b in AUTO_CANDIDATES}
-        # glibc reusing freed maps (coff.model.runtime.keep_freed_memory) makes torch's parts much faster
-        ident = json.dumps({"keys": keys, "cpu": cpu_name(), "threads": threads, "precision": self.precision,
-                            "malloc_tuned": malloc_tuned(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
-                            "choice": CHOICE_FORMAT}, sort_keys=True)
+        # what the timings depend on; glibc reusing freed maps (keep_freed_memory) makes torch's parts faster
+        conditions = {"cpu": cpu_name(), "threads": threads, "precision": self.precision, "malloc_tuned": malloc_tuned(),
+                      "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""), "choice": CHOICE_FORMAT}
+        ident = json.dumps({"keys": {b: part_key(self.detector, part, b) for b in RUNNERS}, **conditions},
+                           sort_keys=True)
         path = self.cache / f"choice-{self._stem(part, hashlib.sha256(ident.encode()).hexdigest())}.json"
         try:
             backend = json.loads(path.read_text())["backend"]
             if backend == "torch":
                 return backend, TorchRunner(part)
-            if backend in AUTO_CANDIDATES:
+            if backend in RUNNERS:
                 return backend, self.load(part, backend, threads)
         except (OSError, ValueError, KeyError, TypeError):
             pass  # no choice made yet on this CPU, or an unreadable one: time it
         runners: dict[str, Callable] = {}
-        for b in AUTO_CANDIDATES:  # a runtime that cannot take the part leaves the others
+        for b in RUNNERS:  # a runtime that cannot take the part leaves the others
             try:
                 runners[b] = self.load(part, b, threads)
             except Exception as err:
@@ -403,24 +410,19 @@ class Accelerator:
         backend = fastest if ms[fastest] * RUNTIME_MARGIN <= ms["torch"] else "torch"
         self.timed.append(part.name)
         tmp = _atomic_target(path, ".json")
-        tmp.write_text(json.dumps({"backend": backend, "median_ms": ms, "cpu": cpu_name(), "threads": threads,
-                                   "precision": self.precision, "malloc_tuned": malloc_tuned()}, indent=1))
+        tmp.write_text(json.dumps({"backend": backend, "median_ms": ms, **conditions}, indent=1))
         os.replace(tmp, path)
         log.info("the %s runs on %s here (%s)", part.name, backend, ", ".join(f"{b} {t:.1f} ms" for b, t in ms.items()))
         return backend, runners[backend]
 
-    def runner(self, part: Part, arrays: list[np.ndarray]):
-        """The part's runner (a :class:`TorchRunner` when "auto" found torch faster), built when stale."""
-        threads = torch.get_num_threads()
+    def build(self, part: Part, threads: int, arrays: list[np.ndarray]) -> None:
+        """(Re)build the part's runner: a :class:`TorchRunner` when "auto" found torch faster."""
         fingerprint = part.current_fingerprint()
-        if part.runner is not None and part.fingerprint == fingerprint and part.threads == threads:
-            return part.runner
         if self.backend == "auto":
             part.backend, part.runner = self.choose(part, threads, arrays)
         else:
             part.backend, part.runner = self.backend, self.load(part, self.backend, threads)
         part.fingerprint, part.threads = fingerprint, threads
-        return part.runner
 
     def run(self, name: str, *args: Tensor) -> list[Tensor] | None:
         """The part's outputs from the runtime, or None when eager torch must run it."""
@@ -429,21 +431,22 @@ class Accelerator:
         part = self.parts.get(name)
         if part is None or not self.eligible(part, args):
             return None
-        if isinstance(part.runner, TorchRunner) and part.threads == torch.get_num_threads() \
-                and part.fingerprint == part.current_fingerprint():
+        threads = torch.get_num_threads()
+        if part.fresh(threads) and isinstance(part.runner, TorchRunner):
             return None  # "auto" chose torch for this part: the caller's own path, at no cost
         arrays = [a.detach().contiguous().numpy() for a in args]
         with self.lock:
-            try:
-                runner = self.runner(part, arrays)
-            except Exception as err:  # an op the exporter or the runtime does not take, a read-only cache, ...
-                part.failed = True
-                self.warn(f"failed:{self.backend}:{name}", f"{self.backend} could not run the detector's {name} "
-                          f"({type(err).__name__}: {err}); it runs in eager torch")
-                return None
-            if isinstance(runner, TorchRunner):
+            if not part.fresh(threads):
+                try:
+                    self.build(part, threads, arrays)
+                except Exception as err:  # an op the exporter or the runtime does not take, a read-only cache, ...
+                    part.failed = True
+                    self.warn(f"failed:{self.backend}:{name}", f"{self.backend} could not run the detector's {name} "
+                              f"({type(err).__name__}: {err}); it runs in eager torch")
+                    return None
+            if isinstance(part.runner, TorchRunner):
                 return None  # eager torch, the caller's own path
-            outputs = runner(arrays)
+            outputs = part.runner(arrays)
         return [torch.from_numpy(o) for o in outputs]
 
 
@@ -478,7 +481,7 @@ def install(detector, backend: str, cache: Path, warn: Callable[[str, str], None
             precision: str = "fp32") -> Accelerator:
     """Install runtime-backed callables on ``detector`` (see :func:`coff.model.runtime.accelerate`).
 
-    ``backend`` is a runtime or "auto" (each part on the faster of :data:`AUTO_CANDIDATES`, timed on its
+    ``backend`` is a runtime or "auto" (each part on the faster of :data:`RUNNERS`, timed on its
     first call); ``warn(key, message)`` reports a part that falls back to torch (coff.model.runtime: once
     per key).
     """

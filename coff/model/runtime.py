@@ -14,15 +14,17 @@ eager torch whenever the runtime cannot stand in for it: in training mode, when 
 (grad enabled and an input or a weight requires it), for CUDA tensors, for an input of another shape
 or dtype than the exported one, and after the weights were changed in place until the graph has been
 rebuilt (which happens on the next call).  ``backend="auto"`` times each part on every installed
-runtime of :data:`AUTO_ORDER` on its first call and keeps the faster on this CPU (the choice is cached
-beside the graphs); ``precision="bf16"`` runs OpenVINO in bfloat16 where the CPU has it.  A runtime that is missing (or
-fails to export / load) falls back to eager torch with one warning.
+runtime of :data:`AUTO_ORDER` and on torch on its first call, and keeps a runtime only where it is
+clearly faster on this CPU (the choice is cached beside the graphs); ``precision="bf16"`` runs
+OpenVINO in bfloat16 where the CPU has it.  A runtime that is missing (or fails to export / load)
+falls back to eager torch with one warning.
 
 This module imports neither torch nor a runtime (the command-line parsers use it); the export and
 the runners live in :mod:`coff.model.export`.  docs/model.md, "Inference backends".
 """
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import warnings
@@ -104,8 +106,9 @@ def add_backend_argument(parser, default: str = "auto") -> None:
                         help=f"{PRECISION_HELP} (default: %(default)s)")
 
 
+@functools.cache
 def bf16_supported() -> bool:
-    """Whether OpenVINO imports and reports native bfloat16 on this CPU."""
+    """Whether OpenVINO imports and reports native bfloat16 on this CPU (asked once per process)."""
     if runtime_available("openvino") is not None:
         return False
     import openvino
