@@ -11,8 +11,9 @@ inputs (the map and pseudo-image of a seeded synthetic cloud):
 * eager torch (the detector as it trains; its convolutions already run channels-last inside);
 * torch, channels-last: the whole module and its inputs converted to channels-last memory;
 * ``torch.compile`` (inductor), skipped with a note when it does not compile on this CPU (``--no-compile``);
-* ONNX Runtime and OpenVINO (f32), OpenVINO in bfloat16 (where the CPU has it) and ``auto`` (each part
-  on the runtime it times faster here; the note names it) through :func:`coff.model.runtime.accelerate`,
+* ONNX Runtime and OpenVINO (f32), OpenVINO in bfloat16 (where the CPU has it), both runtimes on the
+  int8 RPN + head (calibrated on the warm-up calls' one map, so its max abs diff is a best case) and
+  ``auto`` (each part on the runtime it times faster here; the note names it) through :func:`coff.model.runtime.accelerate`,
   the path ``coff detect`` / ``eval`` / ``node`` take (numpy conversions included).
 
 The table gives the median and p90 over ``--repeats`` calls after ``--warmup`` calls, the speed-up
@@ -36,12 +37,14 @@ import torch
 
 from coff.geometry.grid import BEVGrid
 from coff.model.detector import load_detector
+from coff.model.export import INT8_CALIBRATION_INPUTS, INT8_PARTS
 from coff.model.runtime import (accelerate, backend_of, bf16_supported, cache_dir, keep_freed_memory, resolve_backend,
                                 runtime_available)
 
 GRID_360 = BEVGrid(x_range=(-70.4, 70.4), y_range=(-40.0, 40.0), z_range=(-3.0, 1.0), cell=0.4, stride=2)
 RUNTIME_VARIANTS = {"onnxruntime": ("onnxruntime", "fp32"), "openvino": ("openvino", "fp32"),
-                    "openvino bf16": ("openvino", "bf16"), "auto": ("auto", "fp32")}  # name -> (backend, precision)
+                    "openvino bf16": ("openvino", "bf16"), "onnxruntime int8": ("onnxruntime", "int8"),
+                    "openvino int8": ("openvino", "int8"), "auto": ("auto", "fp32")}  # name -> (backend, precision)
 VARIANTS = ("torch", "torch channels-last", "torch.compile", *RUNTIME_VARIANTS)
 AUTO_PARTS = {"RPN+head": ("head",), "extractor": ("extractor",), "codec": ("compress", "restore")}
 
@@ -109,6 +112,9 @@ def bench_grid(label: str, detector, args, cache: Path) -> list[dict]:
         calls, part_rows = {}, {}
         for variant in VARIANTS:
             det, note = runners[variant]
+            int8 = RUNTIME_VARIANTS.get(variant, ("", ""))[1] == "int8"
+            if int8 and not set(AUTO_PARTS[part]) & set(INT8_PARTS):
+                det, note = None, "int8 quantises the RPN + head only"
             row = part_rows[variant] = {"grid": shape, "part": part, "variant": variant, "note": note, "times": []}
             rows.append(row)
             if det is None:
@@ -123,8 +129,9 @@ def bench_grid(label: str, detector, args, cache: Path) -> list[dict]:
                     start = time.perf_counter()
                     out = call(*feed)  # export + load, or compilation
                     row["first"] = (time.perf_counter() - start) * 1e3
-                    for _ in range(max(0, args.warmup - 1)):
-                        call(*feed)
+                    # int8: the first inputs calibrate the graph (run in eager torch); then it is quantised
+                    for _ in range(max(args.warmup - 1, INT8_CALIBRATION_INPUTS if int8 else 0)):
+                        out = call(*feed)
             except Exception as err:  # no compiler, an unsupported op, ...
                 row["note"] = f"skipped: {type(err).__name__}: {str(err).splitlines()[0][:80]}"
                 continue

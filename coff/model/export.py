@@ -28,7 +28,7 @@ import time
 import tempfile
 import threading
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -84,6 +84,8 @@ class Part:
     failed: bool = False
     path: Path | None = None
     backend: str | None = None  # the runtime that runs it ("auto" chooses per part)
+    calibration: list = field(default_factory=list)  # int8: its first inputs (per call, the arrays of one row)
+    calibrated: str = ""  # int8: the hash of the calibration its graph was quantised on ("" while collecting)
 
     def tensors(self) -> list[Tensor]:
         return [t for m in self.modules for t in (*m.parameters(), *m.buffers())]
@@ -196,10 +198,55 @@ def build_artifact(part: Part, backend: str, path: Path) -> None:
         onnx_tmp.unlink(missing_ok=True)
 
 
+# The parts quantised under precision "int8": the RPN + head is most of the dense work, and the others
+# make the message (the extractor's map and the codec's code go on the wire as they are computed)
+INT8_PARTS = ("head",)
+# its first inputs, run in fp32, calibrate its int8 graph; the graph is cached under their hash, so the same
+# weights on the same first frames give the same graph
+INT8_CALIBRATION_INPUTS = 8
+
+
+def calibration_hash(calibration: list[list[np.ndarray]]) -> str:
+    h = hashlib.sha256()
+    for arrays in calibration:
+        for a in arrays:
+            h.update(f"{a.dtype}:{a.shape};".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+class _Calibration:
+    """The inputs onnxruntime's calibrator reads (its CalibrationDataReader interface)."""
+
+    def __init__(self, input_names, calibration: list[list[np.ndarray]]):
+        self._feeds = iter([dict(zip(input_names, arrays)) for arrays in calibration])
+
+    def get_next(self):
+        return next(self._feeds, None)
+
+
+def quantize_int8(part: Part, path: Path, calibration: list[list[np.ndarray]]) -> None:
+    """A QDQ int8 ONNX graph of ``part`` at ``path``, read by both runtimes: int8 weights per output channel,
+    uint8 activations whose ranges are the min / max over ``calibration`` (onnxruntime's static quantisation)."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=path.parent, prefix=".int8-") as tmp:
+        fp32, prepared, out = Path(tmp) / "fp32.onnx", Path(tmp) / "prepared.onnx", Path(tmp) / "int8.onnx"
+        export_onnx(part, fp32)
+        quant_pre_process(str(fp32), str(prepared))  # shape inference and folding, as the quantiser expects
+        quantize_static(str(prepared), str(out), _Calibration(part.input_names, calibration),
+                        quant_format=QuantFormat.QDQ, per_channel=True, activation_type=QuantType.QUInt8,
+                        weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax)
+        os.chmod(out, 0o644)
+        os.replace(out, path)
+
+
 # ---------------------------------------------------------------------------------------------- runners
 class OrtRunner:
     def __init__(self, path: Path, threads: int, input_names, output_names, precision: str = "fp32"):
-        # precision: always fp32 here (coff.model.runtime.resolve_precision refuses bf16 on onnxruntime)
+        # precision: fp32, or int8 for a quantised graph (coff.model.runtime.resolve_precision refuses bf16 here)
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -229,7 +276,7 @@ class OvRunner:
         if _ov_core is None:
             _ov_core = ov.Core()
         # always explicit: on a CPU with bfloat16, OpenVINO's own default is bf16, which moves the head maps by 0.03
-        config = {"INFERENCE_PRECISION_HINT": {"fp32": "f32"}.get(precision, precision),
+        config = {"INFERENCE_PRECISION_HINT": {"fp32": "f32", "int8": "f32"}.get(precision, precision),
                   "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
         self.compiled = _ov_core.compile_model(_ov_core.read_model(str(path)), "CPU", config)
         self.request = self.compiled.create_infer_request()
@@ -346,7 +393,7 @@ class Accelerator:
             name = next(iter(chosen.values()))
         else:
             name = "auto (" + ", ".join(f"{n}: {b}" for n, b in sorted(chosen.items())) + ")"
-        return name + (" bf16" if self.precision == "bf16" else "")
+        return name + ("" if self.precision == "fp32" else f" {self.precision}")
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(**state)
@@ -371,21 +418,49 @@ class Accelerator:
         H, W = self.detector.cfg.grid.map_shape
         return f"{part.name}-{getattr(self.detector, 'model_id', 'model')}-{H}x{W}-{key[:16]}"
 
+    def part_precision(self, part: Part) -> str:
+        """What ``part`` runs in: "int8" quantises :data:`INT8_PARTS`, and the other parts then run fp32."""
+        if self.precision == "int8":
+            return "int8" if part.name in INT8_PARTS else "fp32"
+        return self.precision
+
+    def _artifact(self, part: Part, backend: str) -> tuple[Path, Callable[[Path], None]]:
+        """Where ``part``'s graph for ``backend`` is cached, and how to build it there."""
+        if self.part_precision(part) == "int8":  # one QDQ .onnx, read by both runtimes
+            key = hashlib.sha256((part_key(self.detector, part, "onnxruntime") + part.calibrated).encode()).hexdigest()
+            return self.cache / f"{self._stem(part, key)}-int8.onnx", lambda p: quantize_int8(part, p, part.calibration)
+        path = self.cache / f"{self._stem(part, part_key(self.detector, part, backend))}{SUFFIX[backend]}"
+        return path, lambda p: build_artifact(part, backend, p)
+
     def load(self, part: Part, backend: str, threads: int):
         """A runner of ``part`` on ``backend``, exporting it into the cache first when it is not there."""
-        path = self.cache / f"{self._stem(part, part_key(self.detector, part, backend))}{SUFFIX[backend]}"
+        path, build = self._artifact(part, backend)
         if not path.is_file():
             log.info("exporting the %s for %s to %s", part.name, backend, path)
-            build_artifact(part, backend, path)
+            build(path)
             self.exports.append(part.name)
         self.loads.append(part.name)
         part.path = path
-        return RUNNERS[backend](path, threads, part.input_names, part.output_names, self.precision)
+        return RUNNERS[backend](path, threads, part.input_names, part.output_names, self.part_precision(part))
+
+    def calibrating(self, part: Part, args: tuple) -> bool:
+        """int8: whether ``part`` still collects its calibration inputs (this call then runs in eager torch)."""
+        if self.part_precision(part) != "int8" or part.calibrated:
+            return False
+        rows = [a.detach().numpy() for a in args]
+        for row in range(rows[0].shape[0]):
+            if len(part.calibration) < INT8_CALIBRATION_INPUTS:
+                part.calibration.append([np.array(r[row:row + 1], copy=True) for r in rows])
+        if len(part.calibration) < INT8_CALIBRATION_INPUTS:
+            return True
+        part.calibrated = calibration_hash(part.calibration)
+        return False
 
     def choose(self, part: Part, threads: int, arrays: list[np.ndarray]):
         """(backend, runner) of the runtime faster on this CPU for ``part``: read from the cache, or timed."""
         # what the timings depend on; glibc reusing freed maps (keep_freed_memory) makes torch's parts faster
-        conditions = {"cpu": cpu_name(), "threads": threads, "precision": self.precision, "malloc_tuned": malloc_tuned(),
+        conditions = {"cpu": cpu_name(), "threads": threads, "precision": self.part_precision(part),
+                      "calibration": part.calibrated, "malloc_tuned": malloc_tuned(),
                       "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""), "choice": CHOICE_FORMAT}
         ident = json.dumps({"keys": {b: part_key(self.detector, part, b) for b in RUNNERS}, **conditions},
                            sort_keys=True)
@@ -437,6 +512,8 @@ class Accelerator:
         arrays = [a.detach().contiguous().numpy() for a in args]
         with self.lock:
             if not part.fresh(threads):
+                if self.calibrating(part, args):
+                    return None
                 try:
                     self.build(part, threads, arrays)
                 except Exception as err:  # an op the exporter or the runtime does not take, a read-only cache, ...

@@ -16,7 +16,8 @@ or dtype than the exported one, and after the weights were changed in place unti
 rebuilt (which happens on the next call).  ``backend="auto"`` times each part on every installed
 runtime of :data:`AUTO_ORDER` and on torch on its first call, and keeps a runtime only where it is
 clearly faster on this CPU (the choice is cached beside the graphs); ``precision="bf16"`` runs
-OpenVINO in bfloat16 where the CPU has it.  A runtime that is missing (or fails to export / load)
+OpenVINO in bfloat16 where the CPU has it, and ``precision="int8"`` quantises the RPN + head (its first
+inputs calibrate it).  A runtime that is missing (or fails to export / load)
 falls back to eager torch with one warning.
 
 This module imports neither torch nor a runtime (the command-line parsers use it); the export and
@@ -41,7 +42,7 @@ BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 RUNTIMES = ("onnxruntime", "openvino")  # the exported-graph backends
 # The candidates of "auto", each part timed on this CPU on its first call (coff.model.export.Accelerator.choose)
 AUTO_ORDER = ("onnxruntime", "openvino")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "int8")
 
 BACKEND_HELP = ("inference backend of the detector's dense parts (extractor, wire codec, RPN + head): auto = per "
                 "part, an installed runtime where it is 1.2x faster than torch on this CPU (timed once, cached), "
@@ -50,7 +51,9 @@ BACKEND_HELP = ("inference backend of the detector's dense parts (extractor, wir
                 "(docs/model.md)")
 PRECISION_HELP = ("arithmetic of the exported graphs: fp32 agrees with torch to 1e-4; bf16 runs OpenVINO in bfloat16 "
                   "where the CPU has it (AVX512-BF16, AMX: the RPN + head about 1.8x faster, head maps within 0.05 "
-                  "of fp32, held-out AP within 0.13 point), else fp32 with a warning")
+                  "of fp32, held-out AP within 0.13 point), else fp32 with a warning; int8 quantises the RPN + head on either "
+                  "runtime, calibrated on its first 8 inputs (which run in fp32): about 3x faster than torch with "
+                  "OMP_WAIT_POLICY=PASSIVE, held-out AP within 0.3 point")
 
 # What load_detector accelerates with when it is given no backend: eager torch for library use (training,
 # tests); the inference commands (coff detect, eval, node, ...) set their --backend here (coff.cli.main).
@@ -100,7 +103,7 @@ def default_precision() -> str:
 
 
 def add_backend_argument(parser, default: str = "auto") -> None:
-    """``--backend {auto,torch,onnxruntime,openvino}`` and ``--precision {fp32,bf16}`` on a command that only infers."""
+    """``--backend {auto,torch,onnxruntime,openvino}`` and ``--precision {fp32,bf16,int8}`` on a command that only infers."""
     parser.add_argument("--backend", choices=BACKENDS, default=default, help=f"{BACKEND_HELP} (default: %(default)s)")
     parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
                         help=f"{PRECISION_HELP} (default: %(default)s)")
@@ -120,10 +123,13 @@ def bf16_supported() -> bool:
 
 
 def resolve_precision(backend: str, precision: str) -> str:
-    """The precision that will run on the resolved ``backend``: bf16 needs OpenVINO on a CPU that has it."""
+    """The precision that will run on the resolved ``backend``: bf16 needs OpenVINO on a CPU that has it, int8 a
+    runtime; eager torch runs fp32."""
     check_precision(precision)
     if precision == "fp32" or backend == "torch":
         return "fp32"
+    if precision == "int8":  # both runtimes read the quantised graph; VNNI or AMX makes it fast
+        return "int8"
     if backend == "onnxruntime":
         raise ValueError("--precision bf16 runs on openvino (or auto); onnxruntime runs fp32 only")
     if not bf16_supported():
@@ -186,7 +192,7 @@ def accelerate(detector, backend: str | None = "auto", cache: str | Path | None 
     Returns the same detector, with runtime-backed ``head``, ``backbone.forward`` and (with a codec)
     ``codec.compress`` / ``codec.restore`` installed on the instance; ``backend="torch"`` removes them.
     Graphs are exported lazily, on a part's first eligible call, into ``cache`` (default
-    :func:`cache_dir`).  ``precision`` (None: :func:`default_precision`) is "fp32" or "bf16"
+    :func:`cache_dir`).  ``precision`` (None: :func:`default_precision`) is "fp32", "bf16" or "int8"
     (:func:`resolve_precision`).
     """
     from coff.model.export import install, uninstall
@@ -205,7 +211,7 @@ def backend_of(detector) -> str:
     """The backend installed on ``detector`` by :func:`accelerate` ("torch" if none).
 
     With "auto", the runtimes its parts chose so far: "auto" before the first call, then for example
-    "openvino" or "auto (extractor: onnxruntime, head: openvino)"; " bf16" is appended in bfloat16.
+    "openvino" or "auto (extractor: onnxruntime, head: openvino)"; " bf16" or " int8" is appended.
     """
     accelerator = getattr(detector, "_coff_runtime", None)
     return "torch" if accelerator is None else accelerator.describe()

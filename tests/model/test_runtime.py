@@ -446,3 +446,54 @@ def test_inference_commands_keep_freed_memory_and_training_does_not(monkeypatch)
     assert main(["train", "--data", "d", "--out", "o"]) == 0 and calls == [1]
     monkeypatch.undo()
     assert runtime.keep_freed_memory() is True and runtime.keep_freed_memory() is True  # glibc takes it, twice
+
+
+INT8_ATOL = 0.6  # 8-bit activations: the shipped head maps on held-out 360-degree maps moved by at most 0.36
+
+
+def _calibrate_and_run(fast, eager, maps: list[torch.Tensor]) -> list:
+    """Each map through ``fast`` and ``eager``; the int8 graph is built on the 8th call."""
+    with torch.no_grad():
+        return [(fast.head(m), eager.head(m)) for m in maps]
+
+
+@pytest.mark.parametrize("name", RUNTIMES)
+def test_int8_head_calibrates_on_its_first_inputs_keeps_the_boxes_and_is_cached_by_them(name, tmp_path):
+    eager = load_detector("fcooper", grid=SMALL_GRID, backend="torch")
+    fast = accelerate(load_detector("fcooper", grid=SMALL_GRID, backend="torch"), name, cache=tmp_path,
+                      precision="int8")
+    with torch.no_grad():
+        maps = [eager.encode_batch([_cloud(seed, 6000)]) for seed in range(export.INT8_CALIBRATION_INPUTS + 1)]
+    pairs = _calibrate_and_run(fast, eager, maps)
+    calibration, quantised = pairs[:export.INT8_CALIBRATION_INPUTS - 1], pairs[export.INT8_CALIBRATION_INPUTS - 1:]
+    assert all(torch.equal(f.cls, e.cls) for f, e in calibration)  # collected while eager torch ran them
+    assert fast._coff_runtime.exports == ["head"] and backend_of(fast) == f"{name} int8"
+    for f, e in quantised:
+        diffs = {n: _max_diff(getattr(f, n), getattr(e, n)) for n in ("cls", "reg", "dir")}
+        assert 1e-4 < max(diffs.values()) <= INT8_ATOL, diffs  # quantised, and close
+    out, ref = quantised[-1]  # a map that was not among the calibration inputs
+    dets, dets_q = (eager.decode(o, score_threshold=0.05)[0] for o in (ref, out))
+    assert len(dets.boxes) >= 10 and abs(len(dets_q.boxes) - len(dets.boxes)) <= 0.1 * len(dets.boxes)
+    gap = np.linalg.norm(dets.boxes[:10, None, :2] - dets_q.boxes[None, :, :2], axis=-1).min(axis=1)
+    assert (gap < 0.3).all(), gap  # each of the strongest boxes is still there (their order may swap)
+
+    again = accelerate(load_detector("fcooper", grid=SMALL_GRID, backend="torch"), name, cache=tmp_path,
+                       precision="int8")
+    _calibrate_and_run(again, eager, maps)
+    assert again._coff_runtime.exports == [] and again._coff_runtime.loads == ["head"]  # the same inputs: cached
+    other = accelerate(load_detector("fcooper", grid=SMALL_GRID, backend="torch"), name, cache=tmp_path,
+                       precision="int8")
+    _calibrate_and_run(other, eager, maps[1:] + maps[:1])
+    assert other._coff_runtime.exports == ["head"]  # other first inputs: its own calibration
+    assert len(list(tmp_path.glob("head-*-int8.onnx"))) == 2
+
+
+def test_int8_quantises_the_head_only(tiny, tmp_path):
+    if runtime.runtime_available("onnxruntime") is not None:
+        pytest.skip("onnxruntime is not installed")
+    fast = accelerate(tiny, "onnxruntime", cache=tmp_path, precision="int8")
+    accelerator = fast._coff_runtime
+    parts = export._parts(fast)
+    assert [accelerator.part_precision(p) for p in parts.values()] == ["fp32", "int8", "fp32", "fp32"]
+    assert list(parts) == ["extractor", "head", "compress", "restore"]
+    assert runtime.resolve_precision("torch", "int8") == "fp32"
