@@ -113,7 +113,7 @@ def bench_grid(label: str, detector, args, cache: Path) -> list[dict]:
         for variant in VARIANTS:
             det, note = runners[variant]
             int8 = RUNTIME_VARIANTS.get(variant, ("", ""))[1] == "int8"
-            if int8 and not set(AUTO_PARTS[part]) & set(INT8_PARTS):
+            if int8 and not set(AUTO_PARTS[part]) & set(INT8_PARTS):  # noqa
                 det, note = None, "int8 quantises the RPN + head only"
             row = part_rows[variant] = {"grid": shape, "part": part, "variant": variant, "note": note, "times": []}
             rows.append(row)

@@ -198,9 +198,9 @@ def build_artifact(part: Part, backend: str, path: Path) -> None:
         onnx_tmp.unlink(missing_ok=True)
 
 
-# The parts quantised under precision "int8": the RPN + head is most of the dense work, and the others
-# make the message (the extractor's map and the codec's code go on the wire as they are computed)
-INT8_PARTS = ("head",)
+# The parts quantised under precision "int8": the extractor and the RPN + head are nearly all of the dense
+# work; the codec's 1 x 1 convolutions are small, and its code is the message
+INT8_PARTS = ("head", "extractor")
 # its first inputs, run in fp32, calibrate its int8 graph; the graph is cached under their hash, so the same
 # weights on the same first frames give the same graph
 INT8_CALIBRATION_INPUTS = 8

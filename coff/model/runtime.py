@@ -16,8 +16,8 @@ or dtype than the exported one, and after the weights were changed in place unti
 rebuilt (which happens on the next call).  ``backend="auto"`` times each part on every installed
 runtime of :data:`AUTO_ORDER` and on torch on its first call, and keeps a runtime only where it is
 clearly faster on this CPU (the choice is cached beside the graphs); ``precision="bf16"`` runs
-OpenVINO in bfloat16 where the CPU has it, and ``precision="int8"`` quantises the RPN + head (its first
-inputs calibrate it).  A runtime that is missing (or fails to export / load)
+OpenVINO in bfloat16 where the CPU has it, and ``precision="int8"`` quantises the extractor and the RPN + head
+(their first inputs calibrate them).  A runtime that is missing (or fails to export / load)
 falls back to eager torch with one warning.
 
 This module imports neither torch nor a runtime (the command-line parsers use it); the export and
@@ -35,8 +35,8 @@ from coff.model.memory import keep_freed_memory
 
 __all__ = ["BACKENDS", "RUNTIMES", "AUTO_ORDER", "PRECISIONS", "accelerate", "add_backend_argument", "backend_of",
            "bf16_supported", "cache_dir", "check_backend", "check_precision", "default_backend", "default_precision",
-           "keep_freed_memory", "resolve_backend", "resolve_precision", "runtime_available", "set_default_backend",
-           "set_default_precision"]
+           "keep_freed_memory", "precision_of", "resolve_backend", "resolve_precision", "runtime_available",
+           "set_default_backend", "set_default_precision"]
 
 BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 RUNTIMES = ("onnxruntime", "openvino")  # the exported-graph backends
@@ -51,9 +51,9 @@ BACKEND_HELP = ("inference backend of the detector's dense parts (extractor, wir
                 "(docs/model.md)")
 PRECISION_HELP = ("arithmetic of the exported graphs: fp32 agrees with torch to 1e-4; bf16 runs OpenVINO in bfloat16 "
                   "where the CPU has it (AVX512-BF16, AMX: the RPN + head about 1.8x faster, head maps within 0.05 "
-                  "of fp32, held-out AP within 0.13 point), else fp32 with a warning; int8 quantises the RPN + head on either "
-                  "runtime, calibrated on its first 8 inputs (which run in fp32): about 3x faster than torch with "
-                  "OMP_WAIT_POLICY=PASSIVE, held-out AP within 0.3 point")
+                  "of fp32, held-out AP within 0.13 point), else fp32 with a warning; int8 quantises the extractor and the RPN + head on "
+                  "either runtime, each calibrated on its first 8 inputs (which run in eager torch): 2-3x faster "
+                  "than torch, held-out AP within 0.25-0.6 point (for a vehicle; compare methods in fp32)")
 
 # What load_detector accelerates with when it is given no backend: eager torch for library use (training,
 # tests); the inference commands (coff detect, eval, node, ...) set their --backend here (coff.cli.main).
@@ -205,6 +205,12 @@ def accelerate(detector, backend: str | None = "auto", cache: str | Path | None 
         install(detector, resolved, Path(cache) if cache is not None else cache_dir(), warn_once,
                 resolve_precision(resolved, precision))
     return detector
+
+
+def precision_of(detector) -> str:
+    """The precision of the graphs installed on ``detector`` by :func:`accelerate` ("fp32" if none)."""
+    accelerator = getattr(detector, "_coff_runtime", None)
+    return "fp32" if accelerator is None else accelerator.precision
 
 
 def backend_of(detector) -> str:

@@ -46,6 +46,12 @@ def add_commands(subparsers) -> None:
     receiver.add_argument("--budget-ms", type=float, default=60.0,
                           help="deadline after capture: later messages are dropped for the frame (the rest of "
                                "the 100 ms frame is the receiver's own fusion and head)")
+    receiver.add_argument("--rate", type=float, default=10.0,
+                          help="replay rate on the wall clock, Hz; when the receiver is behind by a whole frame it "
+                               "skips one (0: back to back; --clock frame is never paced)")
+    receiver.add_argument("--reuse-ms", type=float, default=200.0,
+                          help="a live sender with no map for a frame by the deadline is fused with its newest "
+                               "earlier map while that is at most this old (0: off; capped at --window-ms)")
     receiver.add_argument("--window-ms", type=float, default=200.0, help="oldest accepted message age")
     receiver.add_argument("--future-ms", type=float, default=40.0, help="accepted clock skew ahead of now")
     receiver.add_argument("--range-m", type=float, default=70.0, help="plausible sender distance")
@@ -140,7 +146,8 @@ def _receiver(args) -> int:
                          value_bound=args.value_bound)
     n = run_receiver(ReceiverConfig(
         data=args.data, split=args.split, scenario=args.scenario, cav=args.cav, trust=args.trust, out=args.out,
-        fusion=args.fusion, budget_ms=args.budget_ms, listen=args.listen, connect=args.connect,
+        fusion=args.fusion, budget_ms=args.budget_ms, rate=args.rate, reuse_ms=args.reuse_ms,
+        listen=args.listen, connect=args.connect,
         frames=args.frames, clock=args.clock, weights=_weights(args), device=args.device,
         score_threshold=args.score_threshold, key_template=args.key_expr, wait_senders=args.wait_senders,
         checks=checks, allow_remote=args.allow_remote, overwrite=args.overwrite,

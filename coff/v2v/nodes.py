@@ -1,18 +1,21 @@
 """Vehicle processes: a sender replays one agent's frames and publishes signed feature maps; a
 receiver computes its own map, waits up to a latency budget for the frame's sender maps, fuses
-the ones that passed the checks and detects.  Each frame's accounting goes to ``stats.jsonl``.
+the ones that passed the checks (or a sender's newest earlier map) and detects.  Both replay at
+``rate`` on the wall clock; a receiver that falls behind skips frames as a LiDAR driver would.
+Each frame's accounting goes to ``stats.jsonl``.
 
 Clocks: ``wall`` stamps messages with ``time.time_ns()`` (one machine shares it);
 ``frame`` stamps them with the frame's place in the replay (index x 100 ms), so the freshness
-check is deterministic however slow the CPU is (lock-step runs and tests).
+check is deterministic however slow the CPU is (lock-step runs and tests); the receiver's replay is
+then not paced (:class:`~coff.v2v.replay.ReplayPacer`; the replay and its clocks are in coff.v2v.replay).
 """
 from __future__ import annotations
 
 import json
-from concurrent.futures import ThreadPoolExecutor
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,13 +24,14 @@ import torch
 from tqdm import tqdm
 
 from coff.data.errors import DataError
-from coff.data.opv2v import OPV2VDataset
 from coff.data.types import AgentObservation, Detections
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_refuted
 from coff.fusion.pipeline import build_fusion, receiver_grid_views
 from coff.geometry.transforms import matrix_to_pose, pose_to_matrix, sender_to_receiver
 from coff.model.detector import load_detector
+from coff.model.export import INT8_CALIBRATION_INPUTS
+from coff.model.runtime import precision_of
 from coff.v2v.checks import Accepted, CheckConfig, MessageChecker, ReceiverSpec, feature_bound
 from coff.v2v.keys import TrustStore, load_private_key
 from coff.v2v.message import DEFAULT_COMPRESSION, encode_message
@@ -35,73 +39,13 @@ from coff.v2v.inbox import FrameInbox, FrameMessages, _sender_id, _sender_order 
 from coff.v2v.link import LinkModel
 from coff.v2v.share import (BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS, MessageConfig, codec_name,
                             compose, sender_message)
+from coff.v2v.replay import (FRAME_PERIOD_NS, Clock, Prefetched, ReplayPacer, _listing, _ms,  # noqa: F401 (nodes API)
+                             open_dataset)
 from coff.v2v.transport import DEFAULT_KEY_TEMPLATE, Received, Transport, check_endpoints, data_key
 
 log = logging.getLogger("coff.v2v.nodes")
 
-FRAME_PERIOD_NS = 100_000_000  # 10 Hz
-CLOCKS = ("wall", "frame")
 FUSIONS = ("ego", "fcooper", "coff", "attfuse")  # map-level strategies (coff.fusion.pipeline.MAP_METHODS)
-
-
-class Clock:
-    """Generation / reception time: wall time or the frame's place in the replay."""
-
-    def __init__(self, mode: str = "wall"):
-        if mode not in CLOCKS:
-            raise ValueError(f"clock must be one of {CLOCKS}, got {mode!r}")
-        self.mode = mode
-
-    def now(self, frame_index: int) -> int:
-        return time.time_ns() if self.mode == "wall" else frame_index * FRAME_PERIOD_NS
-
-
-def _ms(seconds: float) -> float:
-    return round(seconds * 1e3, 3)
-
-
-_MAX_LISTED = 20  # how many names an error lists before it just counts
-
-
-def _listing(names) -> str:
-    names = [str(n) for n in names]
-    if not names:
-        return "none"
-    more = f" and {len(names) - _MAX_LISTED} more" if len(names) > _MAX_LISTED else ""
-    return ", ".join(names[:_MAX_LISTED]) + more
-
-
-def _folder_names(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
-
-
-def _open_dataset(data: str, split: str, scenario: str, cav: int,
-                  frames: int | None) -> tuple[OPV2VDataset, list[str]]:
-    """The dataset and this node's frame timestamps; a DataError naming the flag for any bad one.
-
-    Runs before the detector is loaded or a Zenoh session opens, so a typo fails at once.
-    """
-    root = Path(data)
-    if not root.is_dir():
-        raise DataError(root, "--data", "is a file, expected an OPV2V-layout dataset folder" if root.exists()
-                        else "no such folder (expected an OPV2V-layout dataset root)")
-    if not (root / split).is_dir():
-        raise DataError(root, "--split", f"no split folder {split!r} here (splits: {_listing(_folder_names(root))})")
-    if frames is not None and frames < 1:
-        raise ValueError(f"--frames {frames}: expected a number of frames >= 1")
-    dataset = OPV2VDataset(root, split)
-    if scenario not in dataset.scenarios():
-        raise DataError(dataset.split_dir, "--scenario",
-                        f"no scenario {scenario!r} (scenarios: {_listing(dataset.scenarios())})")
-    cavs = dataset.cav_ids(scenario)
-    if cav not in cavs:
-        raise DataError(dataset.split_dir / scenario, "--cav",
-                        f"no cav {cav} in scenario {scenario!r} (cavs: {_listing(cavs)})")
-    stamps = dataset.timestamps(scenario)
-    if not stamps:
-        raise DataError(dataset.split_dir / scenario, "--scenario",
-                        "no frame is complete (pcd and yaml) for every cav")
-    return dataset, stamps if frames is None else stamps[:frames]
 
 
 def _load_key(path: str):
@@ -182,38 +126,29 @@ class SenderConfig:
             raise ValueError(f"--select {self.select}: {err}") from None
 
 
-class Prefetched:
-    """A replay's frames read one ahead in a thread: reading a PCD and its YAML (~30 ms) is the replay's
-    cost, not a vehicle's, and must not make the vehicle fall behind its 10 Hz schedule."""
-
-    def __init__(self, dataset: OPV2VDataset, scenario: str, cav: int, stamps: list[str]):
-        self.dataset, self.scenario, self.cav = dataset, scenario, cav
-        self._next = dict(zip(stamps, stamps[1:]))
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="replay")
-        self._ahead = {stamps[0]: self._pool.submit(dataset.agent, scenario, cav, stamps[0])} if stamps else {}
-
-    def agent(self, scenario: str, cav: int, stamp: str) -> AgentObservation:
-        if (scenario, cav) != (self.scenario, self.cav) or stamp not in self._ahead:
-            return self.dataset.agent(scenario, cav, stamp)
-        nxt = self._next.get(stamp)
-        if nxt is not None:
-            self._ahead[nxt] = self._pool.submit(self.dataset.agent, scenario, cav, nxt)
-        return self._ahead.pop(stamp).result()
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+def calibrate_int8(detector, dataset, scenario: str, cav: int, stamps: list[str], work: Callable) -> None:
+    """``--precision int8``: a graph calibrates on its first inputs (coff.model.export.INT8_CALIBRATION_INPUTS).
+    Hand it this node's own first frames, each encoded and given to ``work`` (the node's dense work on its
+    own map), before the 10 Hz replay starts: the quantisation (about a second a part) then costs no frame,
+    and a later run on the same frames loads the cached graphs."""
+    if precision_of(detector) != "int8":
+        return
+    with torch.inference_mode():
+        for stamp in stamps[:INT8_CALIBRATION_INPUTS]:
+            work(_encode(detector, dataset.agent(scenario, cav, stamp).points))
 
 
 def run_sender(cfg: SenderConfig) -> int:
     """Replay, encode, sign and publish one agent's frames at ``cfg.rate``; returns frames sent."""
     # every input is checked before the (slow) detector load and before any Zenoh session opens
-    dataset, stamps = _open_dataset(cfg.data, cfg.split, cfg.scenario, cfg.cav, cfg.frames)
+    dataset, stamps = open_dataset(cfg.data, cfg.split, cfg.scenario, cfg.cav, cfg.frames)
     private_key = _load_key(cfg.key)
     check_endpoints(cfg.listen, cfg.allow_remote, "--listen")
     check_endpoints(cfg.connect, cfg.allow_remote, "--connect")
     clock = Clock(cfg.clock)
     detector = load_detector(cfg.weights, cfg.device)
     message = cfg.message
+    calibrate_int8(detector, dataset, cfg.scenario, cfg.cav, stamps, lambda fmap: compose(detector, fmap, message))
     key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
     with Transport(cfg.listen, cfg.connect, cfg.allow_remote) as transport:
         publisher = transport.publisher(key)
@@ -262,6 +197,8 @@ class ReceiverConfig:
     # the late rule's deadline after capture; the rest of the 100 ms frame is for the receiver's own
     # verify + warp + fusion + RPN + NMS (docs/v2v.md, bench/receiver.py)
     budget_ms: float = 60.0
+    rate: float = 10.0  # replay rate on the wall clock, Hz (0: back to back); --clock frame is never paced
+    reuse_ms: float = 200.0  # oldest earlier map that stands in for a sender with none on time (0: off)
     listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = field(default_factory=list)
     frames: int | None = None
@@ -288,13 +225,17 @@ class ReceiverConfig:
             raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
         if not 0 <= self.budget_ms < float("inf"):
             raise ValueError(f"--budget-ms {self.budget_ms}: expected a finite deadline >= 0 ms after capture")
+        if not 0 <= self.rate < float("inf"):
+            raise ValueError(f"--rate {self.rate}: expected a finite replay rate >= 0 Hz (0: back to back)")
+        if not 0 <= self.reuse_ms < float("inf"):
+            raise ValueError(f"--reuse-ms {self.reuse_ms}: expected a finite age >= 0 ms (0: no reuse)")
         Clock(self.clock)
 
 
 def run_receiver(cfg: ReceiverConfig) -> int:
     """Process ``cfg.frames`` frames; writes predictions/<timestamp>.json and stats.jsonl."""
     # every input is checked before the (slow) detector load and before any Zenoh session opens
-    dataset, stamps = _open_dataset(cfg.data, cfg.split, cfg.scenario, cfg.cav, cfg.frames)
+    dataset, stamps = open_dataset(cfg.data, cfg.split, cfg.scenario, cfg.cav, cfg.frames)
     trust = _load_trust(cfg.trust)
     out = Path(cfg.out)
     above = next((p for p in (out / "predictions", out, *out.parents) if p.exists()), None)
@@ -307,22 +248,31 @@ def run_receiver(cfg: ReceiverConfig) -> int:
     check_endpoints(cfg.connect, cfg.allow_remote, "--connect")
     clock = Clock(cfg.clock)
     detector = load_detector(cfg.weights, cfg.device)
+    calibrate_int8(detector, dataset, cfg.scenario, cfg.cav, stamps,
+                   lambda own: detector.head(_as_if_fused(cfg, own)[None]))
     (out / "predictions").mkdir(parents=True, exist_ok=True)
     own_key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
     all_keys = data_key(cfg.scenario, "*", cfg.key_template)
     known = [data_key(cfg.scenario, c, cfg.key_template) for c in dataset.cav_ids(cfg.scenario)]
     with Transport(cfg.listen, cfg.connect, cfg.allow_remote, link=cfg.link) as transport, \
             open(out / "stats.jsonl", "w") as stats_file:
-        transport.subscribe(all_keys)  # first, so senders start while this node calibrates (messages queue)
-        transport.watch_liveliness(all_keys)
+        # calibrate before subscribing: senders start replaying once a subscriber is there, and a paced
+        # receiver that joined late would start its own replay frames behind theirs
         own_maps, checker = _make_checker(cfg, detector, dataset, stamps, trust)
+        transport.subscribe(all_keys)
+        transport.watch_liveliness(all_keys)
         _wait_for_senders(transport, own_key, cfg.wait_senders, cfg.wait_senders_s)
-        inbox = FrameInbox(transport, checker, own_key, known)
+        inbox = FrameInbox(transport, checker, own_key, known, reuse_ms=_reuse_ms(cfg))
         replay = Prefetched(dataset, cfg.scenario, cfg.cav, stamps)
+        pacer = ReplayPacer(cfg.rate if clock.mode == "wall" else 0.0, len(stamps))
         try:
             for index, stamp in enumerate(tqdm(stamps, desc=f"receiver {cfg.cav}", unit="frame")):
-                stats = _receive_frame(cfg, detector, replay, clock, checker, inbox, index, stamp,
-                                       own_maps.pop(stamp, None))
+                own_map = own_maps.pop(stamp, None)
+                if pacer.skips(index):
+                    stats = _skip_frame(replay, inbox, pacer, index, stamp)
+                else:
+                    stats = _receive_frame(cfg, detector, replay, clock, checker, inbox, index, stamp, own_map,
+                                           capture_ns=pacer.capture_ns(index))
                 stats_file.write(json.dumps(stats) + "\n")
                 stats_file.flush()
         finally:
@@ -330,6 +280,21 @@ def run_receiver(cfg: ReceiverConfig) -> int:
             replay.close()
     log.info("rejections over the run: %s", dict(checker.rejections))
     return len(stamps)
+
+
+def _reuse_ms(cfg: ReceiverConfig) -> float:
+    """The inbox's reuse age: none for ego (it fuses nothing); never past the freshness window, so a
+    held message reused is never refused as stale and no map older than the checks allow is fused."""
+    return 0.0 if cfg.fusion == "ego" else min(cfg.reuse_ms, cfg.checks.window_ms)
+
+
+def _as_if_fused(cfg: ReceiverConfig, own: torch.Tensor) -> torch.Tensor:
+    """The own map fused with itself, as if from a sender at the receiver's pose: an input on the scale of the
+    fused maps the head reads (CoFF's X and Y scale them), for the int8 calibration before any sender is heard."""
+    if cfg.fusion == "ego":
+        return own
+    everywhere = torch.ones(own.shape[1:], dtype=torch.bool, device=own.device)
+    return build_fusion(cfg.fusion, cfg.fusion_cfg).fuse(own, [own], [everywhere])
 
 
 def _make_checker(cfg: ReceiverConfig, detector, dataset, stamps: list[str],
@@ -404,18 +369,33 @@ def _fuse_detect(cfg: ReceiverConfig, detector, own_map: torch.Tensor, accepted:
     return FusedFrame(detections, method, accepted, list(masks.cpu().numpy()), T_s2r, seconds, implausible)
 
 
+def _skip_frame(replay: Prefetched, inbox: FrameInbox, pacer: ReplayPacer, index: int, stamp: str) -> dict:
+    """Leave frame ``stamp`` out: the next one is captured already, and working on this one would only
+    fall further behind."""
+    behind_ms = pacer.behind_ms(index)
+    replay.skip(stamp)
+    inbox.skip(stamp)
+    log.warning("frame %s skipped: %.0f ms behind its capture, the next frame is in", stamp, behind_ms)
+    return {"frame": stamp, "index": index, "skipped": True, "behind_ms": behind_ms}
+
+
 def _idle_s(spans: list[tuple[float, float]], start: float, end: float) -> float:
     """Seconds of ``spans`` inside [start, end]: the worker's waits while the receiver had nothing else to do."""
     return sum(max(0.0, min(b, end) - max(a, start)) for a, b in spans)
 
 
 def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker: MessageChecker,
-                   inbox: FrameInbox, index: int, stamp: str, own_map) -> dict:
-    """One frame: own map, the messages collected and checked (beside it with ``parallel_verify``), fuse, detect."""
+                   inbox: FrameInbox, index: int, stamp: str, own_map, capture_ns: int | None = None) -> dict:
+    """One frame: own map, the messages collected and checked (beside it with ``parallel_verify``), fuse, detect.
+
+    ``capture_ns``: the frame's capture on the wall clock (paced replay); None: now, as processing starts.
+    """
     receiver = dataset.agent(cfg.scenario, cfg.cav, stamp)
     rejected_before = Counter(checker.rejections)
-    t_capture = time.perf_counter()
-    deadline_ns = time.time_ns() + int(cfg.budget_ms * 1e6)  # the late rule's deadline: capture + budget
+    t_capture = time.perf_counter()  # processing starts: own_work counts from here
+    started_ns = time.time_ns()
+    capture_ns = started_ns if capture_ns is None else capture_ns
+    deadline_ns = capture_ns + int(cfg.budget_ms * 1e6)  # the late rule's deadline: capture + budget
     args = (stamp, deadline_ns, cfg.fusion != "ego", receiver.pose, lambda: clock.now(index))
     pending = inbox.start(*args) if cfg.parallel_verify else None  # decode + verify beside the own encode
     with torch.inference_mode():
@@ -429,13 +409,13 @@ def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker
         got = pending.result() if pending is not None else inbox.collect(*args)
         t_got = time.perf_counter()
         missing = inbox.missing(got.on_time)
-        accepted = _nearest(sorted(got.accepted, key=lambda a: a.header.sender), receiver, cfg.fusion_cfg.max_senders)
+        usable = sorted(got.accepted + got.reused, key=lambda a: a.header.sender)
+        accepted = _nearest(usable, receiver, cfg.fusion_cfg.max_senders)
         result = _fuse_detect(cfg, detector, own_map, accepted, receiver.pose)
     t_boxes = time.perf_counter()
-    if cfg.fusion != "ego" and not result.accepted:
-        log.warning("frame %s: no sender map usable (missing %s), ego-only", stamp, missing or "none")
-    elif missing:
-        log.warning("frame %s: no map from %s by the %.0f ms deadline", stamp, missing, cfg.budget_ms)
+    used = {str(a.header.sender) for a in result.accepted}
+    reused = {sid: age for sid, age in got.reused_age_ms.items() if sid in used}
+    _log_senders(cfg, stamp, result, missing, reused)
     detections, defence = result.detections, {}
     if cfg.defence.enabled and result.method != "ego":
         t4 = time.perf_counter()
@@ -449,14 +429,26 @@ def _receive_frame(cfg: ReceiverConfig, detector, dataset, clock: Clock, checker
     idle_s = _idle_s(got.idle, t_wait, t_got)
     return {
         "frame": stamp, "index": index, "fusion": result.method,
-        "senders_used": [a.header.sender for a in result.accepted],
+        "senders_used": [a.header.sender for a in result.accepted], "reused": reused,
         "bytes": _bytes_by_sender(got.on_time), "missing": [_sender_id(k) for k in missing],
         "late": got.late, "lost": got.lost, "link_bytes": got.link_bytes, "late_total": inbox.late,
         "rejections": dict(Counter(checker.rejections) - rejected_before + result.implausible),
         "boxes": len(detections), "defence": defence,
+        "behind_ms": _ms(max(0, started_ns - capture_ns) / 1e9),  # processing start - capture
         "latency_ms": _latency_ms(got, result, encode_s, t_got - t_wait - idle_s, idle_s,
                                   t_boxes - t_capture - idle_s + earlier_s),
     }
+
+
+def _log_senders(cfg: ReceiverConfig, stamp: str, result: FusedFrame, missing: list[str], reused: dict) -> None:
+    """Ego-only and a sender with no map at all are warnings; an earlier map standing in is expected (info)."""
+    without = [k for k in missing if _sender_id(k) not in reused]
+    if cfg.fusion != "ego" and not result.accepted:
+        log.warning("frame %s: no sender map usable (missing %s), ego-only", stamp, missing or "none")
+    elif without:
+        log.warning("frame %s: no map from %s by the %.0f ms deadline", stamp, without, cfg.budget_ms)
+    if reused:
+        log.info("frame %s: reused earlier maps (sender: age ms) %s", stamp, reused)
 
 
 def _bytes_by_sender(items: list[Received]) -> dict[str, int]:
@@ -468,19 +460,25 @@ def _bytes_by_sender(items: list[Received]) -> dict[str, int]:
 
 def _latency_ms(got: FrameMessages, result: FusedFrame, encode_s: float, verify_after_s: float, wait_s: float,
                 own_work_s: float) -> dict:
-    """The frame's latency breakdown (ms); ``own_work`` is what bench/receiver.py measures."""
-    used = {a.header.sender for a in result.accepted}
+    """The frame's latency breakdown (ms); ``own_work`` is what bench/receiver.py measures.
+
+    ``end_to_end`` waits only for this frame's messages: a reused map arrived earlier, its check (if
+    it was held unchecked) is ``reuse_verify``.
+    """
+    on_time = {str(ok.header.sender) for ok in got.accepted}
+    used = {str(a.header.sender) for a in result.accepted} & on_time
     verify_ms = {_sender_id(item.key): _ms(seconds) for item, _, seconds in got.checked}
     sender_encode = {str(ok.header.sender): round(ok.header.encode_us / 1e3, 3) for _, ok, _ in got.checked if ok}
     transport = {str(ok.header.sender): round((item.recv_ns - ok.header.sent_ns) / 1e6, 3)
                  for item, ok, _ in got.checked if ok}
     s = result.seconds
-    arrival = max([sender_encode[str(u)] + transport[str(u)] for u in used], default=0.0)
-    receive_ms = sum(verify_ms[str(u)] for u in used)
+    arrival = max([sender_encode[u] + transport[u] for u in used], default=0.0)
+    receive_ms = sum(verify_ms[u] for u in used) + _ms(got.reuse_verify_s)
     return {"encode": _ms(encode_s), "sender_encode": sender_encode, "transport": transport, "decode_verify": verify_ms,
             "verify_after_encode": _ms(max(verify_after_s, 0.0)), "warp": _ms(s["warp"]), "fuse": _ms(s["fuse"]),
             "warp_fuse": _ms(s["warp"] + s["fuse"]), "rpn_head": _ms(s["rpn_head"]), "nms": _ms(s["nms"]),
             "head": _ms(s["rpn_head"] + s["nms"]), "wait": _ms(wait_s), "own_work": _ms(own_work_s),
+            "reuse_verify": _ms(got.reuse_verify_s),
             # capture -> boxes without waiting: own encode runs beside the senders', verification after it
             "end_to_end": round(max(_ms(encode_s), arrival) + receive_ms + _ms(s["warp"] + s["fuse"])
                                 + _ms(s["rpn_head"] + s["nms"]), 3)}

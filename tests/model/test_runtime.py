@@ -488,12 +488,28 @@ def test_int8_head_calibrates_on_its_first_inputs_keeps_the_boxes_and_is_cached_
     assert len(list(tmp_path.glob("head-*-int8.onnx"))) == 2
 
 
-def test_int8_quantises_the_head_only(tiny, tmp_path):
+def test_int8_quantises_the_extractor_and_the_head_not_the_codec(tiny, tmp_path):
     if runtime.runtime_available("onnxruntime") is not None:
         pytest.skip("onnxruntime is not installed")
     fast = accelerate(tiny, "onnxruntime", cache=tmp_path, precision="int8")
     accelerator = fast._coff_runtime
     parts = export._parts(fast)
-    assert [accelerator.part_precision(p) for p in parts.values()] == ["fp32", "int8", "fp32", "fp32"]
+    assert [accelerator.part_precision(p) for p in parts.values()] == ["int8", "int8", "fp32", "fp32"]
     assert list(parts) == ["extractor", "head", "compress", "restore"]
     assert runtime.resolve_precision("torch", "int8") == "fp32"
+
+
+
+@pytest.mark.parametrize("name", RUNTIMES)
+def test_int8_extractor_keeps_the_background_cells_exactly_zero(name, tmp_path):
+    eager = load_detector("fcooper", grid=SMALL_GRID, backend="torch")
+    fast = accelerate(load_detector("fcooper", grid=SMALL_GRID, backend="torch"), name, cache=tmp_path,
+                      precision="int8")
+    clouds = [_cloud(seed, 6000) for seed in range(export.INT8_CALIBRATION_INPUTS + 2)]
+    with torch.no_grad():
+        pairs = [(fast.encode_batch([c]), eager.encode_batch([c])) for c in clouds]
+    assert "extractor" in fast._coff_runtime.exports
+    for got, ref in pairs[export.INT8_CALIBRATION_INPUTS:]:  # quantised: the calibration saw other clouds
+        background = ref.abs().sum(dim=1) == 0  # (B, H, W): cells with no point near them
+        assert torch.equal(got.abs().sum(dim=1) == 0, background)  # the occupancy mask comes after the int8 convolutions
+        assert 0 < _max_diff(got, ref) <= 0.05 * float(ref.abs().max())  # measured about 1.5 % on held-out maps

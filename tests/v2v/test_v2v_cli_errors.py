@@ -202,6 +202,14 @@ def test_sender_bad_rate(world, capsys):
     _one_error(capsys, "node", "--rate", "0")
 
 
+@pytest.mark.parametrize("flag, value", [("--rate", "-1"), ("--rate", "inf"), ("--reuse-ms", "-5"),
+                                         ("--reuse-ms", "nan")])
+def test_receiver_bad_rate_or_reuse(world, capsys, flag, value):
+    assert main(_receiver(world, **{flag: value})) == 2
+    _one_error(capsys, "node", f"{flag} {value}")
+    assert not (world / "run").exists()
+
+
 @pytest.mark.parametrize("value, needles", [("high", ["--select high", "select=SCORE"]),
                                             ("1.5:2", ["--select 1.5:2", "[0, 1]"]),
                                             ("0.2:99", ["--select 0.2:99", "0-16 cells"])])

@@ -176,3 +176,105 @@ def test_start_collects_in_one_worker_thread():
         assert [i.key for i in got.on_time] == [data_key(SCENARIO, 11)]
     inbox.close()
     assert len(threads) == 2 and threads[0] is threads[1] is not threading.main_thread()
+
+
+# ------------------------------------------- reuse: a sender's newest earlier map stands in
+
+MS = 1_000_000  # ns; FakeTransport stamps a message of seq s with gen_ns = s, so frame clocks below are ages
+
+
+def _reusing(reuse_ms: float = 200.0, checker=None):
+    transport = FakeTransport()
+    _alive(transport, 11)
+    return transport, FrameInbox(transport, checker or FakeChecker(), OWN, reuse_ms=reuse_ms)
+
+
+def _late(transport, inbox, frame: str, seq: int, now_ms: float):
+    """A frame whose message from 11 arrives 1 ns after its deadline."""
+    deadline = time.time_ns() + 10**9
+    transport.deliver(11, frame, seq, sent_ns=deadline + 1)
+    return inbox.collect(frame, deadline, True, POSE, lambda: int(now_ms * MS))
+
+
+def _empty(inbox, frame: str, now_ms: float):
+    """A frame for which nothing arrives (its deadline is now: no waiting)."""
+    return inbox.collect(frame, time.time_ns(), True, POSE, lambda: int(now_ms * MS))
+
+
+def _reused(got) -> list[int]:
+    return [a.header.seq for a in got.reused]
+
+
+def test_a_late_message_is_reused_by_the_next_frame_not_by_its_own_and_checked_once_when_needed():
+    transport, inbox = _reusing()
+    got = _late(transport, inbox, "000000", 0, now_ms=0)
+    assert got.late == ["11"] and got.reused == [] and inbox.checker.checked == []  # the late rule holds for its frame
+    got = _empty(inbox, "000001", now_ms=100)
+    assert _reused(got) == [0] and got.reused_age_ms == {"11": 100.0}
+    assert inbox.checker.checked == [100 * MS]  # checked when needed, at that frame's clock
+    assert inbox.missing(got.on_time) == [data_key(SCENARIO, 11)]  # no message for this frame: still missing
+    got = _empty(inbox, "000002", now_ms=200)  # still young enough: the accepted map again, not checked again
+    assert _reused(got) == [0] and got.reused_age_ms == {"11": 200.0} and len(inbox.checker.checked) == 1
+    assert _empty(inbox, "000003", now_ms=201).reused == []  # older than reuse_ms
+
+
+def test_no_reuse_when_too_old_when_off_or_when_the_sender_is_dead():
+    transport, inbox = _reusing(reuse_ms=200.0)
+    _late(transport, inbox, "000000", 0, now_ms=0)
+    assert _empty(inbox, "000001", now_ms=250).reused == [] and inbox.checker.checked == []  # too old: never checked
+    assert inbox.held == {}  # and let go: it only gets older
+    transport, inbox = _reusing(reuse_ms=0.0)
+    _late(transport, inbox, "000000", 0, now_ms=0)
+    assert _empty(inbox, "000001", now_ms=100).reused == [] and inbox.held == {} and inbox.newest == {}
+    transport, inbox = _reusing()
+    _late(transport, inbox, "000000", 0, now_ms=0)
+    transport.mark(data_key(SCENARIO, 11), alive=False)
+    assert _empty(inbox, "000001", now_ms=100).reused == [] and inbox.checker.checked == []
+
+
+def test_an_on_time_message_is_kept_and_a_sender_with_a_map_for_the_frame_is_not_reused():
+    transport, inbox = _reusing()
+    _alive(transport, 12)
+    transport.deliver(11, "000000", 0)
+    transport.deliver(12, "000000", 0)
+    got = inbox.collect("000000", time.time_ns() + 10**9, True, POSE, lambda: 0)
+    assert len(got.accepted) == 2 and got.reused == []
+    transport.deliver(12, "000001", 100 * MS)  # 12 is on time for frame 1, 11 sends nothing
+    got = inbox.collect("000001", time.time_ns() + 10**9, False, POSE, lambda: 100 * MS)
+    assert [a.header.sender for a in got.accepted] == [12] and [a.header.sender for a in got.reused] == [11]
+    assert len(inbox.checker.checked) == 3  # each message once; the reused one was checked on time
+
+
+def test_the_newest_candidate_wins_and_a_rejected_one_is_checked_once_then_the_older_map_stands_in():
+    class RejectsSeq1(FakeChecker):
+        def accept(self, data, now_ns, receiver_pose):
+            ok = super().accept(data, now_ns, receiver_pose)
+            if ok.header.seq == 1 * MS:
+                self.rejections["bad"] += 1
+                return None
+            return ok
+
+    for checker, expect in ((FakeChecker(), 1 * MS), (RejectsSeq1(), 0)):
+        transport, inbox = _reusing(checker=checker)
+        transport.deliver(11, "000000", 0)
+        inbox.collect("000000", time.time_ns() + 10**9, True, POSE, lambda: 0)  # on time: kept
+        _late(transport, inbox, "000001", 1 * MS, now_ms=100)  # newer, late: held
+        assert _reused(_empty(inbox, "000002", now_ms=150)) == [expect]
+        assert _reused(_empty(inbox, "000003", now_ms=160)) == [expect]
+        assert len(checker.checked) == 2 and sum(checker.rejections.values()) == (expect == 0)
+
+
+def test_messages_of_a_skipped_frame_or_of_a_done_one_are_held_not_leaked():
+    transport, inbox = _reusing()
+    _alive(transport, 12)
+    transport.deliver(11, "000001", 100 * MS)  # in while frame 0 is processed: pending for frame 1
+    inbox.collect("000000", time.time_ns(), True, POSE, lambda: 0)
+    inbox.skip("000001")  # the receiver is a frame behind
+    assert inbox.pending == {} and inbox.late == 0  # nothing waited for a skipped frame's messages: not late
+    transport.deliver(12, "000001", 100 * MS)  # arrives after its frame was skipped: held too
+    got = _empty(inbox, "000002", now_ms=250)
+    assert got.reused_age_ms == {"11": 150.0, "12": 150.0} and inbox.late == 0
+    transport.deliver(11, "000002", 200 * MS)  # after frame 2 was done: late, and held for frame 3
+    got = _empty(inbox, "000003", now_ms=300)
+    assert inbox.late == 1 and got.reused_age_ms == {"11": 100.0, "12": 200.0}
+    assert len(inbox.checker.checked) == 3  # each message once

@@ -104,3 +104,34 @@ def test_receiver_fuses_an_arrived_map_with_attfuse(tmp_path, one_thread):
     prediction = json.loads((tmp_path / "predictions" / f"{STAMP}.json").read_text())
     assert prediction["fusion"] == "attfuse" and stats["boxes"] == len(expected) == len(prediction["scores"]) > 0
     np.testing.assert_allclose(np.sort(prediction["scores"]), np.sort(expected.scores), atol=2e-5)
+
+
+def test_a_frame_without_a_new_message_fuses_the_senders_earlier_map_and_says_so(tmp_path, one_thread):
+    torch.manual_seed(0)
+    detector = CooperativeDetector(ModelConfig(grid=GRID, pfn_channels=8, block1_channels=16, block1_layers=1,
+                                               block2_channels=16, block2_layers=1, channels=32)).eval()
+    key = load_private_key(generate_keys([SENDER], tmp_path / "keys")[SENDER])
+    receiver = SimpleNamespace(points=_cloud(0, (0, 0, 0)), pose=pose_to_matrix([0, 0, 0, 0, 0, 0]))
+    with torch.no_grad():
+        sender_map = detector.encode(torch.from_numpy(_cloud(1, SENDER_POSE[:3])))
+    message = encode_message(sender_map, sender=SENDER, seq=0, gen_ns=0, scenario=SCENARIO, frame=STAMP,
+                             pose=SENDER_POSE, grid=GRID, model=str(detector.model_id), encoding="dense32",
+                             private_key=key)
+    cfg = _config(tmp_path, "coff")
+    (tmp_path / "predictions").mkdir()
+    checker = MessageChecker(TrustStore.from_dir(tmp_path / "keys" / "trust"), ReceiverSpec.of_detector(detector),
+                             CheckConfig(value_bound=1e6))
+    transport = _OneMessage(message)
+    transport.mark(data_key(SCENARIO, SENDER), alive=True)
+    inbox = FrameInbox(transport, checker, data_key(SCENARIO, RECEIVER), reuse_ms=cfg.reuse_ms)
+    dataset = SimpleNamespace(agent=lambda scenario, cav, stamp: receiver)
+    fresh = _receive_frame(cfg, detector, dataset, Clock("frame"), checker, inbox, 0, STAMP, None)
+    assert fresh["reused"] == {} and fresh["missing"] == [] and fresh["behind_ms"] == 0.0
+    late = time.time_ns() - 80 * 10**6  # captured 80 ms ago: its 60 ms deadline has passed, nothing came
+    stats = _receive_frame(cfg, detector, dataset, Clock("frame"), checker, inbox, 1, "000070", None, capture_ns=late)
+    assert stats["senders_used"] == [SENDER] and stats["reused"] == {str(SENDER): 100.0}  # frame clock: 100 ms on
+    assert stats["missing"] == [str(SENDER)] and stats["bytes"] == {} and stats["rejections"] == {}
+    assert stats["behind_ms"] >= 80.0 and stats["latency_ms"]["wait"] < 50.0  # the deadline was past: no wait
+    boxes = [json.loads((tmp_path / "predictions" / f"{s}.json").read_text()) for s in (STAMP, "000070")]
+    assert boxes[0]["senders"] == boxes[1]["senders"] == [SENDER]
+    assert boxes[0]["boxes"] == boxes[1]["boxes"] and len(boxes[1]["boxes"]) > 0  # the same map fused again
