@@ -22,8 +22,11 @@ Three runs of the same command, the same .venv python, the same data and thread 
     (b) torch    the working tree, ``--backend torch``
     (c) auto     the working tree, ``--backend auto`` (each part on the runtime it times faster here)
     (d) auto bf16  the working tree, ``--backend auto --precision bf16`` (where the CPU has bfloat16)
+    (e) auto int8  the working tree, ``--backend auto --precision int8`` (the extractor and the RPN + head
+                 quantised; its untimed warm-up runs the 8 frames whose inputs calibrate them, so the timed
+                 run loads the cached graphs)
 
-Each is run once untimed on one frame first (``--max-frames 1``: bytecode of the checked-out tree, the
+Each is run once untimed on one frame (int8: eight) first (``--max-frames 1``: bytecode of the checked-out tree, the
 runtime's graph export into its cache, the data in the page cache), then ``--repeats`` times, the three
 interleaved (the order rotates); the table gives the median wall seconds of the whole command (start
 to exit), the eval's own ``seconds`` from metrics.json, and ``x`` = (a)'s median / this median.
@@ -161,15 +164,18 @@ def main() -> int:
             runs = [{"label": "(a) old", "code": commit[:10], "tree": tree, "backend": None},
                     {"label": "(b) torch", "code": head, "tree": ROOT, "backend": "torch"},
                     {"label": "(c) auto", "code": head, "tree": ROOT, "backend": "auto"}]
+            from coff.model.export import INT8_CALIBRATION_INPUTS
             from coff.model.runtime import bf16_supported
 
             if bf16_supported():
                 runs.append({"label": "(d) auto bf16", "code": head, "tree": ROOT, "backend": "auto bf16"})
+            runs.append({"label": "(e) auto int8", "code": head, "tree": ROOT, "backend": "auto int8"})
             for k, run in enumerate(runs):
                 run["out"], run["walls"] = tmp / f"run{k}", []
                 run["out"].mkdir()
-                if not args.no_warmup:
-                    run_eval(args, run, run["out"] / "warmup", 1)
+                if not args.no_warmup:  # int8: the frames whose inputs calibrate its graphs, then cached
+                    warm = INT8_CALIBRATION_INPUTS if (run["backend"] or "").endswith("int8") else 1
+                    run_eval(args, run, run["out"] / "warmup", warm)
             for r in range(args.repeats):
                 for run in runs[r % len(runs):] + runs[:r % len(runs)]:  # rotate who goes first
                     wall = run_eval(args, run, run["out"] / f"timed{r}", args.frames)

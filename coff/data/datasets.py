@@ -8,7 +8,10 @@ and iteration, and ``split_dir``.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TypeVar
 
 from coff.data.errors import DataError
 from coff.data.kitti import KittiDataset, looks_like_kitti
@@ -19,6 +22,7 @@ KITTI_SPLITS = ("training", "testing")  # KITTI's own split folders, in the orde
 DEFAULT_SPLIT = "test"  # the OPV2V layout's split when none is given
 # OPV2V and V2XSet share one reading (world-frame vehicles); V2V4Real's are in each CAV's frame.
 _FLAVOUR = {"auto": "auto", "opv2v": "opv2v", "v2xset": "opv2v", "v2v4real": "v2v4real"}
+T = TypeVar("T")
 
 
 def detect_format(root: Path, split: str) -> str:
@@ -86,3 +90,18 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
 def dataset_from_args(args: argparse.Namespace, root: Path, split: str, **kwargs):
     """:func:`open_dataset` with the ``--format`` / ``--ego`` of a parsed command line."""
     return open_dataset(root, split, format=args.format, ego=args.ego, **kwargs)
+
+
+_END = object()
+
+
+def read_ahead(items: Iterable[T]) -> Iterator[T]:
+    """``items`` in order, the next one read in a worker thread while the caller works on this one:
+    reading a frame (its PCDs and YAML) then overlaps the inference on the last.  An error in the
+    reading is raised here, at the item it belongs to."""
+    iterator = iter(items)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="read-ahead") as pool:
+        pending = pool.submit(next, iterator, _END)
+        while (item := pending.result()) is not _END:
+            pending = pool.submit(next, iterator, _END)
+            yield item

@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from coff.channel.perturb import Perturbation
+from coff.data.datasets import read_ahead
 from coff.data.types import CoopFrame
 from coff.eval import bandwidth
 from coff.eval.camera_filter import camera_filtered
@@ -107,7 +108,7 @@ def run_experiments(weights, frames: Iterable[CoopFrame], fusion_cfg: FusionConf
     records, showcases, shown = [], [], {}
     start = time.perf_counter()
     show_key = weights.key("fcooper")
-    for frame in tqdm(frames, total=n_frames, desc="eval frames", disable=not progress, unit="frame"):
+    for frame in tqdm(read_ahead(frames), total=n_frames, desc="eval frames", disable=not progress, unit="frame"):
         record, encoded, senders = process_frame(weights, frame, variants, fusion_cfg, cfg,
                                                  (lidar_of or {}).get(frame.scenario, ""), perturbation, defence)
         records.append(record)

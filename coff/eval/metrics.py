@@ -44,6 +44,7 @@ with :func:`gt_filter`):
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Literal, Mapping, Sequence
 
@@ -111,10 +112,31 @@ def _iou_fn(iou: str):
     raise ValueError(f"iou must be 'bev' or '3d', got {iou!r}")
 
 
+# A report matches the same frame many times over (per scenario, bin, threshold, heading, interval):
+# the matches of recent frames, keyed by their content, so a repeat costs a hash, not the rotated IoUs
+_MATCH_CACHE: OrderedDict[bytes, FrameMatch] = OrderedDict()
+MATCH_CACHE_SIZE = 20_000
+
+
 def match_frame(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.ndarray,
                 iou_threshold: float = 0.5, iou: IouKind = "bev") -> FrameMatch:
-    """Greedy score-ordered matching of one frame's detections to its GT (see module docstring)."""
+    """Greedy score-ordered matching of one frame's detections to its GT (see module docstring).
+
+    The result is shared with later calls on equal inputs: read it, do not write into it."""
     frame = FrameEval(pred_boxes, pred_scores, gt_boxes)
+    key = b"".join((f"{len(frame.pred_scores)},{len(frame.gt_boxes)},{float(iou_threshold)!r},{iou};".encode(),
+                    frame.pred_boxes.tobytes(), frame.pred_scores.tobytes(), frame.gt_boxes.tobytes()))
+    if key in _MATCH_CACHE:
+        _MATCH_CACHE.move_to_end(key)
+        return _MATCH_CACHE[key]
+    result = _match(frame, iou_threshold, iou)
+    _MATCH_CACHE[key] = result
+    if len(_MATCH_CACHE) > MATCH_CACHE_SIZE:
+        _MATCH_CACHE.popitem(last=False)
+    return result
+
+
+def _match(frame: FrameEval, iou_threshold: float, iou: str) -> FrameMatch:
     n, m = len(frame.pred_scores), len(frame.gt_boxes)
     result = FrameMatch(np.zeros(n, bool), np.full(n, -1, np.int64), np.zeros(n),
                         np.zeros(m, bool), np.full(m, -1, np.int64))

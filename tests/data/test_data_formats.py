@@ -162,3 +162,26 @@ def test_kitti_layout_is_detected(format_roots):
     assert frame.camera is not None and len(frame.camera.dontcare) == 1
     with pytest.raises(ValueError, match="--ego 3"):
         open_dataset(format_roots["kitti"], "training", ego=3)
+
+
+def test_read_ahead_keeps_the_order_reads_one_ahead_and_raises_at_the_bad_item():
+    import threading
+
+    from coff.data.datasets import read_ahead
+
+    read = []
+
+    def frames():
+        for k in range(4):
+            read.append((k, threading.current_thread().name))
+            if k == 3:
+                raise ValueError("frame 3 is corrupt")
+            yield k
+
+    got = []
+    with pytest.raises(ValueError, match="frame 3 is corrupt"):
+        for item in read_ahead(frames()):
+            got.append(item)
+            assert len(read) <= item + 2  # never more than one frame ahead of the caller
+    assert got == [0, 1, 2] and [k for k, _ in read] == [0, 1, 2, 3]
+    assert all(name.startswith("read-ahead") for _, name in read)  # read beside the caller, not by it

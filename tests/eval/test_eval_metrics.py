@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 
+from coff.eval import metrics
 from coff.geometry.grid import BEVGrid
 from coff.eval.metrics import (
     FrameEval, by_distance, evaluate, gt_filter, match_frame, match_split, per_frame_recall, pr_curve,
@@ -280,3 +281,19 @@ def test_ignored_detections_dropped_in_bootstrap_stats():
     assert plain["ap"] < 1.0
     built = FrameEval.from_detections(Detections(boxes(*dets), scores), boxes(*gts), np.array([False, True, False]))
     assert evaluate([built]) == evaluate([frames[0]])
+
+
+def test_match_frame_repeats_come_from_the_cache_and_keep_threshold_and_content_apart(monkeypatch):
+    calls = []
+    real = metrics._match
+    monkeypatch.setattr(metrics, "_match", lambda *a: calls.append(a[1]) or real(*a))
+    monkeypatch.setattr(metrics, "_MATCH_CACHE", metrics.OrderedDict())
+    gt = np.array([[10.0, 0, 0, 4, 2, 1.5, 0]])
+    pred = np.array([[10.6, 0, 0, 4, 2, 1.5, 0]])  # BEV IoU 3.4 / 4.6 = 0.739
+    assert metrics.match_frame(pred, [0.9], gt, 0.5).is_tp.tolist() == [True]
+    assert metrics.match_frame(pred.copy(), np.array([0.9]), gt.copy(), 0.5).is_tp.tolist() == [True]
+    assert calls == [0.5]  # the same content in other arrays: no second matching
+    assert metrics.match_frame(pred, [0.9], gt, 0.75).is_tp.tolist() == [False]  # a threshold of its own
+    moved = pred + [[1.0, 0, 0, 0, 0, 0, 0]]  # IoU 2.4 / 5.6 = 0.43
+    assert metrics.match_frame(moved, [0.9], gt, 0.5).is_tp.tolist() == [False]
+    assert calls == [0.5, 0.75, 0.5]
