@@ -114,7 +114,7 @@ def bench_grid(label: str, detector, args, cache: Path) -> list[dict]:
             det, note = runners[variant]
             int8 = RUNTIME_VARIANTS.get(variant, ("", ""))[1] == "int8"
             if int8 and not set(AUTO_PARTS[part]) & set(INT8_PARTS):  # noqa
-                det, note = None, "int8 quantises the RPN + head only"
+                det, note = None, "int8 leaves it in fp32"
             row = part_rows[variant] = {"grid": shape, "part": part, "variant": variant, "note": note, "times": []}
             rows.append(row)
             if det is None:

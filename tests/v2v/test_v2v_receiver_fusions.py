@@ -72,22 +72,28 @@ def _cloud(seed: int, offset) -> np.ndarray:
     return np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32)
 
 
-def test_receiver_fuses_an_arrived_map_with_attfuse(tmp_path, one_thread):
+def _one_sender(tmp_path, fusion: str, seq: int):
+    """A tiny detector, a receiver at the origin, one signed sender message of frame STAMP, the config and checker."""
     torch.manual_seed(0)
     detector = CooperativeDetector(ModelConfig(grid=GRID, pfn_channels=8, block1_channels=16, block1_layers=1,
                                                block2_channels=16, block2_layers=1, channels=32)).eval()
     key = load_private_key(generate_keys([SENDER], tmp_path / "keys")[SENDER])
-    receiver_pose = pose_to_matrix([0, 0, 0, 0, 0, 0])
-    receiver = SimpleNamespace(points=_cloud(0, (0, 0, 0)), pose=receiver_pose)
+    receiver = SimpleNamespace(points=_cloud(0, (0, 0, 0)), pose=pose_to_matrix([0, 0, 0, 0, 0, 0]))
     with torch.no_grad():
         sender_map = detector.encode(torch.from_numpy(_cloud(1, SENDER_POSE[:3])))  # (C, H, W), the sender's frame
-    message = encode_message(sender_map, sender=SENDER, seq=1, gen_ns=0, scenario=SCENARIO, frame=STAMP,
+    message = encode_message(sender_map, sender=SENDER, seq=seq, gen_ns=0, scenario=SCENARIO, frame=STAMP,
                              pose=SENDER_POSE, grid=GRID, model=str(detector.model_id), encoding="dense32",
                              private_key=key)
-    cfg = _config(tmp_path, "attfuse")
+    cfg = _config(tmp_path, fusion)
     (tmp_path / "predictions").mkdir()
     checker = MessageChecker(TrustStore.from_dir(tmp_path / "keys" / "trust"), ReceiverSpec.of_detector(detector),
                              CheckConfig(value_bound=1e6))
+    return detector, receiver, sender_map, message, cfg, checker
+
+
+def test_receiver_fuses_an_arrived_map_with_attfuse(tmp_path, one_thread):
+    detector, receiver, sender_map, message, cfg, checker = _one_sender(tmp_path, "attfuse", seq=1)
+    receiver_pose = receiver.pose
     inbox = FrameInbox(_OneMessage(message), checker, data_key(SCENARIO, RECEIVER))
     dataset = SimpleNamespace(agent=lambda scenario, cav, stamp: receiver)
     stats = _receive_frame(cfg, detector, dataset, Clock("frame"), checker, inbox, 0, STAMP, None)
@@ -107,20 +113,7 @@ def test_receiver_fuses_an_arrived_map_with_attfuse(tmp_path, one_thread):
 
 
 def test_a_frame_without_a_new_message_fuses_the_senders_earlier_map_and_says_so(tmp_path, one_thread):
-    torch.manual_seed(0)
-    detector = CooperativeDetector(ModelConfig(grid=GRID, pfn_channels=8, block1_channels=16, block1_layers=1,
-                                               block2_channels=16, block2_layers=1, channels=32)).eval()
-    key = load_private_key(generate_keys([SENDER], tmp_path / "keys")[SENDER])
-    receiver = SimpleNamespace(points=_cloud(0, (0, 0, 0)), pose=pose_to_matrix([0, 0, 0, 0, 0, 0]))
-    with torch.no_grad():
-        sender_map = detector.encode(torch.from_numpy(_cloud(1, SENDER_POSE[:3])))
-    message = encode_message(sender_map, sender=SENDER, seq=0, gen_ns=0, scenario=SCENARIO, frame=STAMP,
-                             pose=SENDER_POSE, grid=GRID, model=str(detector.model_id), encoding="dense32",
-                             private_key=key)
-    cfg = _config(tmp_path, "coff")
-    (tmp_path / "predictions").mkdir()
-    checker = MessageChecker(TrustStore.from_dir(tmp_path / "keys" / "trust"), ReceiverSpec.of_detector(detector),
-                             CheckConfig(value_bound=1e6))
+    detector, receiver, _, message, cfg, checker = _one_sender(tmp_path, "coff", seq=0)
     transport = _OneMessage(message)
     transport.mark(data_key(SCENARIO, SENDER), alive=True)
     inbox = FrameInbox(transport, checker, data_key(SCENARIO, RECEIVER), reuse_ms=cfg.reuse_ms)
