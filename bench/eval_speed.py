@@ -5,8 +5,9 @@ docs/results.md (``data/heldout``, the paper's three scenarios x 1-3 senders)::
 
     COFF=.venv/bin/coff scripts/heldout_data.sh data/heldout
     .venv/bin/python bench/eval_speed.py --data data/heldout --split test --frames 81 --threads 2
+    mkdir -p /tmp/oldw && git archive 95e043d coff/weights | tar -x -C /tmp/oldw   # the old front-grid weights
     .venv/bin/python bench/eval_speed.py --data data/heldout --split test --frames 81 --threads 2 \\
-        --same-weights coff/weights
+        --same-weights /tmp/oldw/coff/weights
 
 (Three evals of 81 frames x 7 methods per ``--repeats``, after three one-frame warm-ups.  A quick check
 of the bench itself: the ``make bench`` set, ``--data bench_data --frames 1 --no-warmup``.)
@@ -36,8 +37,9 @@ The two commits may ship weights on different grids (before the runtime: the fro
 metrics.json ``config`` (each weight's ``source`` resolved by that run's own code to its YAML), and the
 scoring region.  A speed-up across grids mixes the code with the size of the problem; ``--same-weights
 DIR`` passes ``--weights-dir DIR`` to every run (both commits accept it; DIR holds ``<name>.safetensors``
-and ``<name>.yaml`` or ``<name>/`` run folders named as the per-method protocol's weights, e.g.
-``coff/weights``), so the code alone is compared.  The last columns compare AP@0.5 (all frames) with (a)
+and ``<name>.yaml`` or ``<name>/`` run folders named as the per-method protocol's weights), so the code
+alone is compared: the old code cannot read today's 360-degree weights (``model.point_axes``), today's
+code reads the old front-grid ones (extracted from 95e043d as above).  The last columns compare AP@0.5 (all frames) with (a)
 and (b): the runtime must not change the boxes (issue #27: the same AP to 0.1 point).
 """
 from __future__ import annotations
@@ -143,7 +145,8 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=81, help="coff eval --max-frames (the issue: 81)")
     parser.add_argument("--commit", default="95e043d", help="the code to compare with (default: before the runtime)")
     parser.add_argument("--same-weights", metavar="DIR",
-                        help="--weights-dir DIR for every run, so the code alone is compared (e.g. coff/weights)")
+                        help="--weights-dir DIR for every run, so the code alone is compared (e.g. the old commit's "
+                             "coff/weights, extracted with git archive)")
     parser.add_argument("--threads", type=int, default=2, help="OMP_NUM_THREADS of every run (torch and runtimes)")
     parser.add_argument("--repeats", type=int, default=1, help="timed runs of each, interleaved")
     parser.add_argument("--no-warmup", action="store_true", help="skip the untimed one-frame run of each")
