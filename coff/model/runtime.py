@@ -129,6 +129,9 @@ def resolve_precision(backend: str, precision: str) -> str:
     if precision == "fp32" or backend == "torch":
         return "fp32"
     if precision == "int8":  # both runtimes read the quantised graph; VNNI or AMX makes it fast
+        if runtime_available("onnxruntime") is not None:  # whose static quantiser makes the graph
+            warn_once("int8", "int8 needs onnxruntime's quantiser, which is not installed; the dense parts run in fp32")
+            return "fp32"
         return "int8"
     if backend == "onnxruntime":
         raise ValueError("--precision bf16 runs on openvino (or auto); onnxruntime runs fp32 only")

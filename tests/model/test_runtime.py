@@ -513,3 +513,15 @@ def test_int8_extractor_keeps_the_background_cells_exactly_zero(name, tmp_path):
         background = ref.abs().sum(dim=1) == 0  # (B, H, W): cells with no point near them
         assert torch.equal(got.abs().sum(dim=1) == 0, background)  # the occupancy mask comes after the int8 convolutions
         assert 0 < _max_diff(got, ref) <= 0.05 * float(ref.abs().max())  # measured about 1.5 % on held-out maps
+
+
+def test_int8_without_onnxruntime_runs_fp32_with_a_warning(make_detector, tmp_path, monkeypatch):
+    if runtime.runtime_available("openvino") is not None:
+        pytest.skip("openvino is not installed")
+    real = runtime.runtime_available
+    monkeypatch.setattr(runtime, "runtime_available",
+                        lambda name: ImportError("no") if name == "onnxruntime" else real(name))
+    monkeypatch.setattr(runtime, "_warned", set())
+    with pytest.warns(RuntimeWarning, match="int8 needs onnxruntime"):
+        detector = accelerate(make_detector().eval(), "openvino", cache=tmp_path, precision="int8")
+    assert backend_of(detector) == "openvino" and runtime.precision_of(detector) == "fp32"
