@@ -5,9 +5,9 @@ docs/results.md (``data/heldout``, the paper's three scenarios x 1-3 senders)::
 
     COFF=.venv/bin/coff scripts/heldout_data.sh data/heldout
     .venv/bin/python bench/eval_speed.py --data data/heldout --split test --frames 81 --threads 2
-    mkdir -p /tmp/oldw && git archive 95e043d coff/weights | tar -x -C /tmp/oldw   # the old front-grid weights
+    mkdir -p data/old_weights && git archive 95e043d coff/weights | tar -x -C data/old_weights   # the old front-grid weights
     .venv/bin/python bench/eval_speed.py --data data/heldout --split test --frames 81 --threads 2 \\
-        --same-weights /tmp/oldw/coff/weights
+        --same-weights data/old_weights/coff/weights
 
 (Three evals of 81 frames x 7 methods per ``--repeats``, after three one-frame warm-ups.  A quick check
 of the bench itself: the ``make bench`` set, ``--data bench_data --frames 1 --no-warmup``.)
