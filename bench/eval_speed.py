@@ -167,7 +167,7 @@ def main() -> int:
             runs = [{"label": "(a) old", "code": commit[:10], "tree": tree, "backend": None},
                     {"label": "(b) torch", "code": head, "tree": ROOT, "backend": "torch"},
                     {"label": "(c) auto", "code": head, "tree": ROOT, "backend": "auto"}]
-            from coff.model.export import INT8_CALIBRATION_INPUTS
+            from coff.model.export import warm_up_calls
             from coff.model.runtime import bf16_supported
 
             if bf16_supported():
@@ -177,8 +177,8 @@ def main() -> int:
                 run["out"], run["walls"] = tmp / f"run{k}", []
                 run["out"].mkdir()
                 if not args.no_warmup:  # int8: the frames whose inputs calibrate its graphs, then cached
-                    warm = INT8_CALIBRATION_INPUTS if (run["backend"] or "").endswith("int8") else 1
-                    run_eval(args, run, run["out"] / "warmup", warm)
+                    precision = (run["backend"] or "").partition(" ")[2] or "fp32"
+                    run_eval(args, run, run["out"] / "warmup", warm_up_calls(precision))
             for r in range(args.repeats):
                 for run in runs[r % len(runs):] + runs[:r % len(runs)]:  # rotate who goes first
                     wall = run_eval(args, run, run["out"] / f"timed{r}", args.frames)

@@ -38,8 +38,8 @@ columns are the node's ``latency_ms`` keys in stats.jsonl; the free-space defenc
 boxes and is shown apart (``defence``).  ``dense`` is timed around the detector's installed callables
 (``backbone.forward``, ``codec.restore``; whatever the backend put there, so the path is unchanged)
 plus the node's ``rpn_head``.  Medians and p90 over frames x repeats, the first frame of each run
-(the runtime's export or cache load; with ``--precision int8`` the first 8, the head's calibration)
-discarded as warm-up.
+(the runtime's export or cache load; with ``--precision int8`` the first 8, which calibrate the int8
+parts) discarded as warm-up.
 
 Another table puts the same messages on the link model (coff.v2v.link.arrival_times, 27 Mbit/s by
 default): every sender sends when its own encode is done (the receiver's median own encode: the
@@ -68,7 +68,7 @@ from coff.fusion.defence import DefenceConfig
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import matrix_to_pose
 from coff.model.detector import load_detector
-from coff.model.export import INT8_CALIBRATION_INPUTS
+from coff.model.export import warm_up_calls
 from coff.model.runtime import BACKENDS, PRECISIONS, accelerate, backend_of, keep_freed_memory, resolve_backend
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
 from coff.v2v.keys import TrustStore, generate_private_key
@@ -186,8 +186,7 @@ def run(args, fusion: str, n_senders: int, detectors: dict, frames, maps, out: P
     schedule = [(r, k) for r in range(args.repeats) for k in range(len(frames))]
     rows = {backend: {s: [] for s in COLUMNS + ("sizes",)} for backend in detectors}
     order = list(detectors)
-    # warm-up: a runtime's export or cache load; in int8 also the head's calibration inputs (eager torch)
-    warmup = [(0, k % len(frames)) for k in range(INT8_CALIBRATION_INPUTS if args.precision == "int8" else 1)]
+    warmup = [(0, k % len(frames)) for k in range(warm_up_calls(args.precision))]  # untimed
     for index, (_, k) in enumerate(tqdm(warmup + schedule, desc=f"{fusion} {n_senders} sender(s)", leave=False)):
         frame = frames[k]
         stamp = f"{index:06d}"  # one frame name per pass, as a replay's timestamps

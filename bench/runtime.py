@@ -12,7 +12,8 @@ inputs (the map and pseudo-image of a seeded synthetic cloud):
 * torch, channels-last: the whole module and its inputs converted to channels-last memory;
 * ``torch.compile`` (inductor), skipped with a note when it does not compile on this CPU (``--no-compile``);
 * ONNX Runtime and OpenVINO (f32), OpenVINO in bfloat16 (where the CPU has it), both runtimes on the
-  int8 RPN + head (calibrated on the warm-up calls' one map, so its max abs diff is a best case) and
+  int8 extractor and RPN + head (calibrated on the warm-up calls' one input, so its max abs diff is a
+  best case) and
   ``auto`` (each part on the runtime it times faster here; the note names it) through :func:`coff.model.runtime.accelerate`,
   the path ``coff detect`` / ``eval`` / ``node`` take (numpy conversions included).
 
@@ -37,7 +38,7 @@ import torch
 
 from coff.geometry.grid import BEVGrid
 from coff.model.detector import load_detector
-from coff.model.export import INT8_CALIBRATION_INPUTS, INT8_PARTS
+from coff.model.export import INT8_PARTS, warm_up_calls
 from coff.model.runtime import (accelerate, backend_of, bf16_supported, cache_dir, keep_freed_memory, resolve_backend,
                                 runtime_available)
 
@@ -113,7 +114,7 @@ def bench_grid(label: str, detector, args, cache: Path) -> list[dict]:
         for variant in VARIANTS:
             det, note = runners[variant]
             int8 = RUNTIME_VARIANTS.get(variant, ("", ""))[1] == "int8"
-            if int8 and not set(AUTO_PARTS[part]) & set(INT8_PARTS):  # noqa
+            if int8 and not set(AUTO_PARTS[part]) & set(INT8_PARTS):
                 det, note = None, "int8 leaves it in fp32"
             row = part_rows[variant] = {"grid": shape, "part": part, "variant": variant, "note": note, "times": []}
             rows.append(row)
@@ -130,7 +131,7 @@ def bench_grid(label: str, detector, args, cache: Path) -> list[dict]:
                     out = call(*feed)  # export + load, or compilation
                     row["first"] = (time.perf_counter() - start) * 1e3
                     # int8: the first inputs calibrate the graph (run in eager torch); then it is quantised
-                    for _ in range(max(args.warmup - 1, INT8_CALIBRATION_INPUTS if int8 else 0)):
+                    for _ in range(max(args.warmup, warm_up_calls("int8" if int8 else "fp32")) - 1):
                         out = call(*feed)
             except Exception as err:  # no compiler, an unsupported op, ...
                 row["note"] = f"skipped: {type(err).__name__}: {str(err).splitlines()[0][:80]}"

@@ -47,7 +47,7 @@ from receiver import (DenseTimer, add_backend_arguments, _commit, _load, bench_b
 
 from coff.data.opv2v import OPV2VDataset  # noqa: E402
 from coff.geometry.transforms import matrix_to_pose  # noqa: E402
-from coff.model.export import INT8_CALIBRATION_INPUTS  # noqa: E402
+from coff.model.export import warm_up_calls  # noqa: E402
 from coff.model.runtime import backend_of, keep_freed_memory  # noqa: E402
 from coff.v2v.keys import generate_private_key  # noqa: E402
 from coff.v2v.message import DEFAULT_COMPRESSION, encode_message  # noqa: E402
@@ -146,8 +146,7 @@ def main() -> None:
         grids[fusion] = grid_name(next(iter(detectors.values()))[0])
         rows = results[fusion] = {b: {s: [] for s in STAGES + ("bytes",)} for b in detectors}
         order = list(detectors)
-        # warm-up: a runtime's export or cache load; in int8 also the head's calibration inputs (eager torch)
-        warmup = [agents[k % len(agents)] for k in range(INT8_CALIBRATION_INPUTS if args.precision == "int8" else 1)]
+        warmup = [agents[k % len(agents)] for k in range(warm_up_calls(args.precision))]  # untimed
         schedule = warmup + [a for _ in range(args.repeats) for a in agents]
         for index, (stamp, agent) in enumerate(tqdm(schedule, desc=f"{fusion} senders", leave=False)):
             for backend in (order if index % 2 == 0 else order[::-1]):  # alternate who runs first

@@ -206,6 +206,12 @@ INT8_PARTS = ("head", "extractor")
 INT8_CALIBRATION_INPUTS = 8
 
 
+def warm_up_calls(precision: str) -> int:
+    """Calls before every part runs the graph it will keep: the first (export or cache load), or in int8 the
+    calibration inputs (benchmarks leave them out of their timings)."""
+    return INT8_CALIBRATION_INPUTS if precision == "int8" else 1
+
+
 def calibration_hash(calibration: list[list[np.ndarray]]) -> str:
     h = hashlib.sha256()
     for arrays in calibration:
@@ -443,14 +449,13 @@ class Accelerator:
         part.path = path
         return RUNNERS[backend](path, threads, part.input_names, part.output_names, self.part_precision(part))
 
-    def calibrating(self, part: Part, args: tuple) -> bool:
+    def calibrating(self, part: Part, arrays: list[np.ndarray]) -> bool:
         """int8: whether ``part`` still collects its calibration inputs (this call then runs in eager torch)."""
         if self.part_precision(part) != "int8" or part.calibrated:
             return False
-        rows = [a.detach().numpy() for a in args]
-        for row in range(rows[0].shape[0]):
+        for row in range(arrays[0].shape[0]):
             if len(part.calibration) < INT8_CALIBRATION_INPUTS:
-                part.calibration.append([np.array(r[row:row + 1], copy=True) for r in rows])
+                part.calibration.append([np.array(a[row:row + 1], copy=True) for a in arrays])
         if len(part.calibration) < INT8_CALIBRATION_INPUTS:
             return True
         part.calibrated = calibration_hash(part.calibration)
@@ -512,7 +517,7 @@ class Accelerator:
         arrays = [a.detach().contiguous().numpy() for a in args]
         with self.lock:
             if not part.fresh(threads):
-                if self.calibrating(part, args):
+                if self.calibrating(part, arrays):
                     return None
                 try:
                     self.build(part, threads, arrays)
