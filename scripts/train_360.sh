@@ -8,8 +8,13 @@
 # The ablations that no clone carries are retrained with the same script from the shipped weights:
 #   INIT=shipped ALIGN=points SUFFIX=_points METHODS="fcooper coff" (the align: points twins),
 #   INIT=shipped POINT_AXES=polar SUFFIX=_polar (polar pillar features), from fcooper / coff.
+# provmax (coff.fusion.provenance) starts from the shipped fcooper weights (its learned part from zero), so
+# its A/B is INIT=shipped METHODS="fcooper provmax" PRECISION=bf16 SUFFIX=_ab (docs/training.md, "provmax").
+# PRECISION (fp32 | bf16) overrides train.precision; SENDER_ONLY_WEIGHT sets train.sender_only_weight (the loss
+# weight of the cars only a sender sees).
 # Resumable: rerun with the same arguments to continue.
-# usage: [METHODS="fcooper coff"] [POINT_AXES=polar] [ALIGN=points] [INIT=shipped] [SUFFIX=_polar]
+# usage: [METHODS="fcooper coff"] [POINT_AXES=polar] [ALIGN=points] [INIT=shipped] [SUFFIX=_polar] [PRECISION=bf16]
+#        [SENDER_ONLY_WEIGHT=3] [CONFIG=coff/configs/retrain_360_block1.yaml]
 #        scripts/train_360.sh DATA RUNS_DIR STEPS
 set -euo pipefail
 DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}
@@ -19,9 +24,11 @@ pids=()
 for method in ${METHODS:-fcooper coff}; do
   case $method in
     ego|early) init=${method}_3500; config=coff/configs/retrain_360_nocodec.yaml ;;
+    provmax) init=fcooper; config=coff/configs/retrain_360_provmax.yaml ;;
     *) init=${method}_c32; config=coff/configs/retrain_360.yaml ;;
   esac
-  [ "${INIT:-}" = shipped ] && init=$method   # the shipped 360-degree weights of this method
+  [ "${INIT:-}" = shipped ] && [ "$method" != provmax ] && init=$method   # this method's shipped 360-degree weights
+  [ -n "${CONFIG:-}" ] && config=$CONFIG   # e.g. coff/configs/retrain_360_block1.yaml (the later cut)
   name=${method}_360${SUFFIX:-}
   used="$RUNS/$name.yaml"
   if [ -n "${POINT_AXES:-}" ]; then
@@ -29,10 +36,13 @@ for method in ${METHODS:-fcooper coff}; do
   else
     cp "$config" "$used"
   fi
+  if [ -n "${SENDER_ONLY_WEIGHT:-}" ]; then
+    sed -i "s/^  min_points: .*/&\n  sender_only_weight: $SENDER_ONLY_WEIGHT/" "$used"
+  fi
   again=()
   [ -f "$RUNS/$name/state.pt" ] && again=(--resume)
   $COFF train --data "$DATA" --fusion "$method" --config "$used" --init "$init" --out "$RUNS/$name" \
-    ${ALIGN:+--align "$ALIGN"} \
+    ${ALIGN:+--align "$ALIGN"} ${PRECISION:+--precision "$PRECISION"} \
     --steps "$STEPS" --threads 1 ${FRAME_CACHE:+--frame-cache "$FRAME_CACHE"} "${again[@]}" \
     > "$RUNS/$name.log" 2>&1 &
   pids+=($!)

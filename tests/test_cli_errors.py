@@ -172,6 +172,14 @@ def test_simulate_on_a_full_disk(work, capsys, monkeypatch):
     assert [p.name for p in (work / "new/test").iterdir() if not p.name.startswith(".")] == []
 
 
+def test_an_optional_method_without_weights_asks_for_them(work, capsys):
+    argv = ["detect", "--data", str(work / "data"), "--split", "test", "--method", "provmax",
+            "--out", str(work / "preds"), "--device", "cpu"]
+    fails_cleanly(argv, "--weights", capsys, work)
+    plain = _weights(work, "fcooper")  # F-Cooper's weights have no provmax module: refused, not run as F-Cooper
+    fails_cleanly([*argv, "--weights", str(plain)], "provenance", capsys, work)
+
+
 def test_detect_does_not_replace_predictions_without_overwrite(work, capsys):
     argv = _detect(work, WEIGHTS_DIR / "ego.safetensors")
     assert main(argv) == 0

@@ -21,7 +21,7 @@ from coff.eval.records import Variant
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import MAX_DENSE_SHARE, dense_share
 from coff.fusion.late import late_fusion
-from coff.fusion.pipeline import (MAP_METHODS, METHODS, build_fusion, detect_frame, points_tensors,
+from coff.fusion.pipeline import (MAP_METHODS, METHODS, OPTIONAL_METHODS, build_fusion, detect_frame, points_tensors,
                                   receiver_grid_views, sender_clouds)
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import sender_to_receiver
@@ -164,11 +164,11 @@ def used_senders(frame: CoopFrame, senders: Sequence[int], variant: Variant) -> 
 
 def fused_map(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Sequence[int],
               variant: Variant) -> tuple[torch.Tensor, list]:
-    """The (C, H, W) map a map-level variant (ego, fcooper, coff_noenh, coff) hands to the head."""
+    """The (C, H, W) map a map-level variant (ego, fcooper, coff_noenh, coff, attfuse, provmax) hands to the head."""
     if variant.method == "ego":
         return encoded.maps[0], []
     used = [k for k in used_senders(frame, senders, variant) if encoded.delivered is None or encoded.delivered[k]]
-    strategy = build_fusion(variant.method, variant.fusion)
+    strategy = build_fusion(variant.method, variant.fusion, detector)
     if not used:
         return strategy.fuse_with_info(encoded.maps[0], [], [])
     warped, masks = encoded.warp(detector.cfg.grid)
@@ -201,7 +201,7 @@ def box_level(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Sequen
         with torch.no_grad():
             return detect_frame(detector, sub, "early", dataclasses.replace(variant.fusion, comm_range_m=None),
                                 score_threshold=score_threshold)
-    raise ValueError(f"unknown method {variant.method!r} (known: {METHODS})")
+    raise ValueError(f"unknown method {variant.method!r} (known: {METHODS + OPTIONAL_METHODS})")
 
 
 def run_variants(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Sequence[int],

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from coff.eval.records import PROTOCOLS, EvalConfig, Variant
 from coff.fusion.config import S_MODES, FusionConfig
-from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS, METHOD_WEIGHTS, METHODS, trained_alignment
+from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS, METHOD_WEIGHTS, METHODS, OPTIONAL_METHODS, trained_alignment
 from coff.geometry.grid import BEVGrid
 from coff.model.detector import load_detector
 
@@ -72,6 +72,13 @@ def weights_path(name: str, weights_dir: Path | None) -> str | Path:
     return folder if folder.is_dir() else Path(weights_dir) / f"{name}.safetensors"
 
 
+def weights_found(name: str, weights_dir: Path | None) -> bool:
+    """Whether :func:`weights_path` names weights that exist (an optional method runs only then)."""
+    from coff.model.detector import resolve_weights
+
+    return resolve_weights(weights_path(name, weights_dir))[0].is_file()
+
+
 def load_weight_set(protocol: str = "per-method", weights: str | Path = PAPER_WEIGHTS,
                     trained_weights: str | Path | None = None, weights_dir: Path | None = None,
                     device: str = "cpu", align: str | None = None) -> tuple[WeightSet, dict]:
@@ -85,6 +92,8 @@ def load_weight_set(protocol: str = "per-method", weights: str | Path = PAPER_WE
     else:
         sources, method_key = {}, {}
         for method, name in (BROADCAST_METHOD_WEIGHTS if protocol == "broadcast" else METHOD_WEIGHTS).items():
+            if method in OPTIONAL_METHODS and not weights_found(name, weights_dir):
+                continue
             source = weights_path(name, weights_dir)
             # Methods whose weights are the same file share one detector (encoded once per frame).
             same = next((k for k, v in sources.items() if Path(v).resolve() == Path(source).resolve()), None)
@@ -111,7 +120,8 @@ def build_variants(fusion_cfg: FusionConfig, cfg: EvalConfig, weights: WeightSet
         key = kw.pop("key", weights.key(method))
         return Variant(name, method, weights.fusion_for(key, fusion), weights=key, **kw)
 
-    variants = [variant(m, m, fusion_cfg) for m in METHODS]
+    optional = [m for m in OPTIONAL_METHODS if m in weights.method_key]  # their weights were found
+    variants = [variant(m, m, fusion_cfg) for m in (*METHODS, *optional)]
     if TRAINED in weights.method_key:
         variants.append(variant(TRAINED, "coff", fusion_cfg, key=weights.key(TRAINED), label="CoFF-trained weights"))
     for mode in (m for m in S_MODES if m != fusion_cfg.s_mode):  # the other readings of CoFF's S

@@ -20,7 +20,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from coff.fusion.base import FeatureFusion, FusionInfo, check_fusion_inputs, overlap_info
+from coff.fusion.base import FeatureFusion, FusionInfo, fuse_stacked
 
 
 def attention_fuse(receiver: Tensor, senders: Tensor, masks: Tensor) -> Tensor:
@@ -54,8 +54,4 @@ class AttFuseFusion(FeatureFusion):
 
     def fuse_with_info(self, receiver: Tensor, senders: Sequence[Tensor],
                        masks: Sequence[Tensor]) -> tuple[Tensor, list[FusionInfo]]:
-        check_fusion_inputs(receiver, senders, masks)
-        infos = [overlap_info(m) for m in masks]
-        if not senders:
-            return receiver, infos
-        return attention_fuse(receiver, torch.stack(list(senders)), torch.stack(list(masks)).bool()), infos
+        return fuse_stacked(receiver, senders, masks, attention_fuse)

@@ -9,9 +9,10 @@ and a ``fuse_with_info`` variant that also returns one :class:`FusionInfo` per s
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
+import torch
 from torch import Tensor
 
 
@@ -67,6 +68,17 @@ def check_fusion_inputs(receiver: Tensor, senders: Sequence[Tensor], masks: Sequ
             raise ValueError(f"sender {k} map {tuple(sender.shape)} != receiver {tuple(receiver.shape)}")
         if mask.shape != receiver.shape[1:]:
             raise ValueError(f"sender {k} mask {tuple(mask.shape)} != map size {tuple(receiver.shape[1:])}")
+
+
+def fuse_stacked(receiver: Tensor, senders: Sequence[Tensor], masks: Sequence[Tensor],
+                 fuse: Callable[[Tensor, Tensor, Tensor], Tensor]) -> tuple[Tensor, list[FusionInfo]]:
+    """``fuse_with_info`` of a strategy that takes every sender at once: ``fuse(receiver (C, H, W), senders
+    (K, C, H, W), masks (K, H, W) bool)``; the receiver's map as it is when no sender is there."""
+    check_fusion_inputs(receiver, senders, masks)
+    infos = [overlap_info(m) for m in masks]
+    if not senders:
+        return receiver, infos
+    return fuse(receiver, torch.stack(list(senders)), torch.stack(list(masks)).bool()), infos
 
 
 def overlap_info(mask: Tensor) -> FusionInfo:

@@ -10,7 +10,8 @@ from tqdm import tqdm
 
 from coff.data.datasets import add_dataset_arguments, dataset_from_args
 from coff.fusion.config import FusionConfig
-from coff.fusion.pipeline import METHOD_WEIGHTS, METHODS, CooperativeInference, trained_alignment
+from coff.fusion.pipeline import METHOD_WEIGHTS, METHODS, OPTIONAL_METHODS, CooperativeInference, trained_alignment
+from coff.model.detector import resolve_weights
 from coff.model.runtime import add_backend_argument
 
 # The detections coff eval caches and computes AP over (EvalConfig.cache_score_threshold, kept equal by a test).
@@ -23,7 +24,7 @@ def add_commands(subparsers) -> None:
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--data", required=True, type=Path, help="dataset root (OPV2V layout, V2V4Real, V2XSet or KITTI)")
     p.add_argument("--split", default="test")
-    p.add_argument("--method", default="coff", choices=METHODS)
+    p.add_argument("--method", default="coff", choices=METHODS + OPTIONAL_METHODS)
     p.add_argument("--weights", help="shipped weights name, checkpoint dir or .safetensors "
                                       "(default: the method's own shipped weights, coff/weights/<method>; late: ego)")
     p.add_argument("--scenario", default=None, help="only this scenario (default: all)")
@@ -53,6 +54,9 @@ def prediction_record(frame, detections, infos, method: str, model_id: str, grid
 def run_detect(args) -> int:
     """Detect every frame of the split (or one scenario) and write one JSON per frame."""
     weights = args.weights or METHOD_WEIGHTS[args.method]
+    if args.method in OPTIONAL_METHODS and args.weights is None and not resolve_weights(weights)[0].is_file():
+        raise ValueError(f"--method {args.method} ships no weights: give --weights, a run trained with it "
+                         f"(coff train --fusion {args.method}; docs/training.md)")
     cfg = FusionConfig.from_yaml(args.fusion_config) if args.fusion_config else FusionConfig()
     cfg = dataclasses.replace(cfg, align=args.align or trained_alignment(weights))
     dataset = dataset_from_args(args, args.data, args.split)

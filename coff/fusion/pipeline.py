@@ -7,6 +7,7 @@
     coff_noenh  CoFF with Y = 1 (sender enhancement X only)
     coff        CoFF, F = {F3 ∪ max(F1, F2·X)}·Y
     attfuse     OPV2V's attentive fusion: per-cell attention, the receiver's cell as the query
+    provmax     F-Cooper's max plus a learned per-cell correction that sees each agent's vector (not the paper's)
 
 Sender selection: senders farther than ``cfg.comm_range_m`` are dropped, then only the
 ``cfg.max_senders`` nearest (xy distance between LiDAR positions) are kept; the kept senders keep
@@ -29,6 +30,7 @@ from coff.fusion.early import merge_points
 from coff.fusion.ego import EgoFusion
 from coff.fusion.late import late_fusion
 from coff.fusion.maxout import FCooperFusion
+from coff.fusion.provenance import ProvenanceFusion
 from coff.fusion.warp import coverage_masks, warp_batch
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import sender_to_receiver, transform_points
@@ -36,8 +38,11 @@ from coff.model.device import resolve_device
 from coff.model.detector import load_detector
 
 METHODS = ("ego", "late", "early", "fcooper", "coff_noenh", "coff", "attfuse")
-MAP_METHODS = ("ego", "fcooper", "coff_noenh", "coff", "attfuse")  # fuse already-encoded maps
-TRAINABLE_METHODS = ("ego", "early", "fcooper", "coff_noenh", "coff", "attfuse")  # produce one fused map
+# Fusions with learned parts of their own, beyond the paper's and its baselines: `coff eval` runs them
+# when their weights are found (a weights file named as the method), `coff detect` and `coff train` always.
+OPTIONAL_METHODS = ("provmax",)
+MAP_METHODS = ("ego", "fcooper", "coff_noenh", "coff", "attfuse", "provmax")  # fuse already-encoded maps
+TRAINABLE_METHODS = ("ego", "early", "fcooper", "coff_noenh", "coff", "attfuse", "provmax")  # one fused map
 
 
 # Each method's shipped weights (coff/weights/<name>; docs/training.md), trained with that fusion in the loop
@@ -46,7 +51,7 @@ TRAINABLE_METHODS = ("ego", "early", "fcooper", "coff_noenh", "coff", "attfuse")
 # agent.  The per-method protocol feeds them the senders' whole maps (through the codec), the broadcast
 # protocol the V2V nodes' message.
 METHOD_WEIGHTS = {"ego": "ego", "late": "ego", "early": "early", "fcooper": "fcooper",
-                  "coff_noenh": "coff_noenh", "coff": "coff", "attfuse": "attfuse"}
+                  "coff_noenh": "coff_noenh", "coff": "coff", "attfuse": "attfuse", "provmax": "provmax"}
 BROADCAST_METHOD_WEIGHTS = METHOD_WEIGHTS
 
 
@@ -57,13 +62,17 @@ def trained_alignment(weights) -> str:
     return str(trained_fusion(weights).get("align", "features"))
 
 
-def check_method(method: str, allowed: Sequence[str] = METHODS) -> None:
+def check_method(method: str, allowed: Sequence[str] = METHODS + OPTIONAL_METHODS) -> None:
     if method not in allowed:
         raise ValueError(f"unknown or unsupported fusion method {method!r} here; choose from {tuple(allowed)}")
 
 
-def build_fusion(method: str, cfg: FusionConfig) -> FeatureFusion:
-    """The feature-level strategy object for ``method`` (one of MAP_METHODS)."""
+def build_fusion(method: str, cfg: FusionConfig, detector=None) -> FeatureFusion:
+    """The feature-level strategy object for ``method`` (one of MAP_METHODS).
+
+    ``detector``: the network whose learned fusion part provmax runs (its ``provenance`` module);
+    the other strategies have no weights and ignore it.
+    """
     check_method(method, MAP_METHODS)
     if method == "ego":
         return EgoFusion()
@@ -71,6 +80,8 @@ def build_fusion(method: str, cfg: FusionConfig) -> FeatureFusion:
         return FCooperFusion()
     if method == "attfuse":
         return AttFuseFusion()
+    if method == "provmax":
+        return ProvenanceFusion(getattr(detector, "provenance", None))
     return CoFFFusion(cfg, enhance=(method == "coff"))
 
 
@@ -91,14 +102,14 @@ def sender_transforms(receiver: AgentObservation, senders: Sequence[AgentObserva
 
 
 def fuse_maps(receiver_map: Tensor, sender_maps: Sequence[Tensor], T_s2r: Sequence[np.ndarray], grid: BEVGrid,
-              method: str, cfg: FusionConfig) -> tuple[Tensor, list[FusionInfo]]:
+              method: str, cfg: FusionConfig, detector=None) -> tuple[Tensor, list[FusionInfo]]:
     """Bring sender maps (C, H, W) into the receiver grid and fuse -> ((C, H, W), infos).
 
     With ``cfg.align == "features"`` the maps are in each sender's own frame and are warped; with
     "points" they were encoded from aligned points (:func:`aligned_sender_points`) and only the
-    overlap masks come from ``T_s2r``.  This is what a V2V receiver node calls.
+    overlap masks come from ``T_s2r``.  ``detector`` carries provmax's learned part (:func:`build_fusion`).
     """
-    strategy = build_fusion(method, cfg)
+    strategy = build_fusion(method, cfg, detector)
     if len(sender_maps) != len(T_s2r):
         raise ValueError(f"{len(sender_maps)} sender maps but {len(T_s2r)} transforms")
     if method == "ego" or not sender_maps:
@@ -157,7 +168,7 @@ def fuse_frame_with_info(detector, frame: CoopFrame, method: str,
     clouds = [receiver.points] + sender_clouds(senders, transforms, detector.cfg.grid, cfg)
     maps = detector.encode_batch(points_tensors(clouds, device))  # (1 + K, C, H, W)
     received = detector.over_the_wire(maps[1:]) if senders else maps[1:]  # the codec's round trip, if any
-    return fuse_maps(maps[0], list(received), transforms, detector.cfg.grid, method, cfg)
+    return fuse_maps(maps[0], list(received), transforms, detector.cfg.grid, method, cfg, detector)
 
 
 def fuse_frame(detector, frame: CoopFrame, method: str, cfg: FusionConfig) -> Tensor:
@@ -189,7 +200,7 @@ def detect_frame_with_info(detector, frame: CoopFrame, method: str, cfg: FusionC
 
 def detect_frame(detector, frame: CoopFrame, method: str, cfg: FusionConfig,
                  score_threshold: float = 0.1) -> Detections:
-    """Detections of one frame in the receiver frame, for any of the six METHODS (no grad)."""
+    """Detections of one frame in the receiver frame, for any of METHODS and OPTIONAL_METHODS (no grad)."""
     return detect_frame_with_info(detector, frame, method, cfg, score_threshold)[0]
 
 

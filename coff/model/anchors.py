@@ -95,6 +95,7 @@ class AnchorTargets:
     labels: Tensor  # (K,) 1 positive, 0 negative, -1 ignored
     reg: Tensor  # (K, 7) SECOND residuals (valid where labels == 1)
     direction: Tensor  # (K,) direction bin (valid where labels == 1)
+    matched: Tensor | None = None  # (K,) the GT box each anchor learns (valid where labels == 1)
 
 
 def assign_targets(anchors: Tensor, anchors_bev: Tensor, gt: Tensor, pos_iou: float, neg_iou: float,
@@ -105,7 +106,7 @@ def assign_targets(anchors: Tensor, anchors_bev: Tensor, gt: Tensor, pos_iou: fl
     reg = torch.zeros(K, 7, device=anchors.device)
     direction = torch.zeros(K, dtype=torch.long, device=anchors.device)
     if len(gt) == 0:
-        return AnchorTargets(labels, reg, direction)
+        return AnchorTargets(labels, reg, direction, torch.zeros(K, dtype=torch.long, device=anchors.device))
     iou = aligned_iou(anchors_bev, nearest_bev(gt))  # (K, M)
     best_iou, matched = iou.max(dim=1)  # per anchor
     labels[(best_iou >= neg_iou)] = -1
@@ -117,4 +118,4 @@ def assign_targets(anchors: Tensor, anchors_bev: Tensor, gt: Tensor, pos_iou: fl
     pos = labels == 1
     reg[pos] = encode_boxes(gt[matched[pos]], anchors[pos])
     direction[pos] = direction_bin(gt[matched[pos], 6], dir_offset)
-    return AnchorTargets(labels, reg, direction)
+    return AnchorTargets(labels, reg, direction, matched)

@@ -1,6 +1,6 @@
 """2-D BEV networks: the backbone (or extractor) whose output agents exchange, and the RPN.
 
-Two split points (ModelConfig.split, docs/model.md):
+Three split points (ModelConfig.split, docs/model.md):
 
 * ``backbone`` (default): pseudo-image -> :class:`BEVBackbone` (two scales, upsampled, mixed) -> the
   shared 128-channel map; only the 1x1 anchor head runs after fusion.
@@ -8,6 +8,11 @@ Two split points (ModelConfig.split, docs/model.md):
   strided block) -> the shared 128-channel map; after fusion a region proposal network
   (:class:`MultiScaleBlocks`, two scales plus upsampling) runs on the fused map, so convolutions can
   reconcile a receiver's and a sender's features.
+* ``block1`` (fusing later, not the paper's): the extractor and the RPN's first block run on each
+  agent's points in its own frame (:class:`ExtractorBlock1`), so the exchanged map is block1's
+  64-channel output, read by the network in the frame it was made in; the RPN's second scale, its
+  upsampling and mixing run after fusion.  The same layers as ``extractor``, cut one block later, so
+  extractor-split weights start it (:func:`block1_split_tensors`).
 """
 from __future__ import annotations
 
@@ -70,6 +75,38 @@ class OccupancyMask(nn.Module):
         occ = F.max_pool2d(occ, kernel_size=self.stride, stride=self.stride)  # (B, 1, H, W)
         k = self.dilation
         return F.max_pool2d(occ, kernel_size=k, stride=1, padding=k // 2) if k > 1 else occ
+
+
+class ExtractorBlock1(nn.Module):
+    """split "block1": :class:`PillarExtractor`, then the RPN's first block, masked to zero background."""
+
+    def __init__(self, extractor: "PillarExtractor", block1: nn.Sequential, out_channels: int):
+        super().__init__()
+        self.extractor, self.block1, self.out_channels = extractor, block1, out_channels
+
+    def forward(self, pseudo_image: Tensor, occupied: Tensor) -> Tensor:
+        features = self.extractor(pseudo_image, occupied)  # (B, C, H, W), zero background
+        x1 = self.block1(features.contiguous(memory_format=torch.channels_last))  # (B, C1, H, W)
+        # block1's BatchNorm shifts empty cells off zero: the mask keeps the wire's sparsity
+        return (x1 * self.extractor.occupancy(occupied, x1.dtype)).contiguous()
+
+
+def block1_split_tensors(tensors: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Extractor-split weights renamed for split "block1": the RPN's block1 moves before fusion.
+
+    Their wire codec (sized for the 128-channel map) is left out: the 64-channel map needs its own,
+    which starts from PCA like any fresh codec.
+    """
+    out = {}
+    for key, value in tensors.items():
+        if key.startswith("codec."):
+            continue
+        if key.startswith("backbone.blocks."):
+            key = "backbone.extractor." + key[len("backbone."):]
+        elif key.startswith("rpn.block1."):
+            key = "backbone.block1." + key[len("rpn.block1."):]
+        out[key] = value
+    return out
 
 
 class BEVBackbone(MultiScaleBlocks):

@@ -18,7 +18,7 @@ from coff.data.errors import DataError, build_dataclass
 from coff.geometry.grid import BEVGrid
 from coff.model.voxelize import POINT_AXES
 
-SPLITS = ("backbone", "extractor")
+SPLITS = ("backbone", "extractor", "block1")
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
 
 
@@ -31,7 +31,8 @@ class ModelConfig:
     grid: BEVGrid = field(default_factory=BEVGrid)
     # Where the network is cut for exchange (docs/model.md): "backbone" = the whole 2-D backbone runs
     # before fusion and a 1x1 head after it; "extractor" = the paper's VoxelNet split, an extractor
-    # before fusion and an RPN (block1/block2/up_channels below) on the fused map.
+    # before fusion and an RPN (block1/block2/up_channels below) on the fused map; "block1" = the same
+    # layers cut one block later (the RPN's block1 before fusion: a block1_channels map is exchanged).
     split: str = "backbone"
     extractor_channels: int = 64  # split "extractor": width of the extractor's 3x3 convs
     extractor_layers: int = 1  # split "extractor": 3x3 convs after the strided one
@@ -50,6 +51,9 @@ class ModelConfig:
     # learned 1x1 channel codec of the wire (coff.model.codec): senders send this many values per cell,
     # trained in the loop; None sends the full ``channels``
     wire_channels: int | None = None
+    # hidden width of the provmax fusion's learned per-cell correction (coff.model.provenance); None: no
+    # such module (every other method)
+    provenance_hidden: int | None = None
     bn_momentum: float = 0.1  # BatchNorm running-stat update (short CPU runs need the fast 0.1)
     occupancy_dilation: int = 3  # max-pool kernel (map cells) of the non-empty-pillar mask
     anchor_size: tuple[float, float, float] = (3.9, 1.6, 1.56)  # l, w, h of a car
@@ -79,9 +83,13 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.point_axes must be one of {POINT_AXES}, got {self.point_axes!r}")
         if self.split not in SPLITS:
             raise ValueError(f"ModelConfig.split must be one of {SPLITS}, got {self.split!r}")
-        if self.wire_channels is not None and not 1 <= self.wire_channels <= self.channels:
-            raise ValueError(f"ModelConfig.wire_channels must be in [1, channels={self.channels}] (or null: no "
-                             f"codec), got {self.wire_channels!r}")
+        sent = self.block1_channels if self.split == "block1" else self.channels  # the exchanged map's channels
+        if self.wire_channels is not None and not 1 <= self.wire_channels <= sent:
+            raise ValueError(f"ModelConfig.wire_channels must be in [1, {sent}] (the exchanged map's channels) "
+                             f"(or null: no codec), got {self.wire_channels!r}")
+        if self.provenance_hidden is not None and self.provenance_hidden < 1:
+            raise ValueError(f"ModelConfig.provenance_hidden must be >= 1 (or null: no provmax module), "
+                             f"got {self.provenance_hidden!r}")
         if self.occupancy_dilation < 1 or self.occupancy_dilation % 2 == 0:
             raise ValueError("ModelConfig.occupancy_dilation must be an odd number >= 1")
 
@@ -96,6 +104,8 @@ class ModelConfig:
         out["anchor_rotations"] = list(self.anchor_rotations)
         if self.wire_channels is None:  # absent, as in every config written before the codec: same model_id
             del out["wire_channels"]
+        if self.provenance_hidden is None:  # absent from every other method's config: the same model_id
+            del out["provenance_hidden"]
         return out
 
     @classmethod
@@ -135,6 +145,9 @@ class TrainConfig:
     seed: int = 0
     augment: bool = True
     min_points: int = 1  # GT boxes kept for training need this many points (any agent; receiver for ego)
+    # loss weight of the cars only a sender sees (no receiver point, >= min_points in a sender's cloud): the
+    # cells where feature fusion loses to late fusion (docs/benchmarks.md); 1 weighs every car alike
+    sender_only_weight: float = 1.0
     max_senders: int | None = None
     val_every: int = 500  # steps; 0 disables validation
     val_frames: int = 50  # validation frames used each time (first N)
@@ -181,6 +194,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.steps must be >= 1 (or null: train for epochs), got {self.steps!r}")
         if self.max_senders is not None and self.max_senders < 0:
             raise ValueError(f"TrainConfig.max_senders must be >= 0 (or null: all), got {self.max_senders!r}")
+        if not (math.isfinite(self.sender_only_weight) and self.sender_only_weight > 0):
+            raise ValueError(f"TrainConfig.sender_only_weight must be a finite number > 0 (1: every car alike), "
+                             f"got {self.sender_only_weight!r}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"TrainConfig.lr must be a finite number > 0, got {self.lr!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):

@@ -17,11 +17,12 @@ from torch import Tensor, nn
 
 from coff.data.types import Detections
 from coff.geometry.grid import BEVGrid
-from coff.model.backbone import BEVBackbone, MultiScaleBlocks, PillarExtractor
+from coff.model.backbone import BEVBackbone, ExtractorBlock1, MultiScaleBlocks, PillarExtractor
 from coff.model.codec import ChannelCodec
 from coff.model.config import ModelConfig
 from coff.model.encoder import PillarEncoder
 from coff.model.head import AnchorHead, HeadOutput
+from coff.model.provenance import ProvenanceAdapter
 from coff.model.voxelize import PillarVoxelizer
 from coff.model.weights import load_tensors, read_tensors
 
@@ -46,12 +47,20 @@ class CooperativeDetector(nn.Module):
                                         cfg.block2_channels, cfg.block2_layers, cfg.up_channels, cfg.channels,
                                         cfg.grid.stride, cfg.occupancy_dilation, cfg.bn_momentum)
         else:  # "extractor": the exchanged map is the extractor's; the RPN runs on the fused map
-            self.backbone = PillarExtractor(self.encoder.out_channels, cfg.extractor_channels, cfg.extractor_layers,
-                                            cfg.channels, cfg.grid.stride, cfg.occupancy_dilation, cfg.bn_momentum)
-            self.rpn = MultiScaleBlocks(self.backbone.out_channels, 1, cfg.block1_channels, cfg.block1_layers,
+            extractor = PillarExtractor(self.encoder.out_channels, cfg.extractor_channels, cfg.extractor_layers,
+                                        cfg.channels, cfg.grid.stride, cfg.occupancy_dilation, cfg.bn_momentum)
+            self.rpn = MultiScaleBlocks(extractor.out_channels, 1, cfg.block1_channels, cfg.block1_layers,
                                         cfg.block2_channels, cfg.block2_layers, cfg.up_channels, cfg.channels,
                                         cfg.bn_momentum)
-        self.codec = ChannelCodec(cfg.channels, cfg.wire_channels) if cfg.wire_channels else None
+            self.backbone = extractor
+            if cfg.split == "block1":  # the RPN's first block runs before fusion, in each agent's own frame
+                self.backbone = ExtractorBlock1(extractor, self.rpn.block1, cfg.block1_channels)
+                self.rpn.block1 = nn.Identity()
+        self.map_channels = self.backbone.out_channels  # the exchanged map's channels
+        self.codec = ChannelCodec(self.map_channels, cfg.wire_channels) if cfg.wire_channels else None
+        # provmax's learned correction of the max (coff.fusion.provenance); None for every other method
+        self.provenance = (ProvenanceAdapter(self.map_channels, cfg.provenance_hidden) if cfg.provenance_hidden
+                           else None)
         head_in = self.rpn.out_channels if self.rpn is not None else self.backbone.out_channels
         self.anchor_head = AnchorHead(head_in, cfg)
         self.weights_version = "init"  # set by load_detector to the weights file's hash
@@ -86,10 +95,12 @@ class CooperativeDetector(nn.Module):
         """Ego-only detection (no fusion): points -> head maps."""
         return self.head(self.encode_batch(points_list))
 
-    def loss(self, out: HeadOutput, gt_boxes: list[Tensor]) -> dict[str, Tensor]:
-        """gt_boxes: per-sample (M,7) boxes in the receiver frame. Returns {'total','cls','reg','dir'}."""
+    def loss(self, out: HeadOutput, gt_boxes: list[Tensor], gt_weights: list[Tensor] | None = None
+             ) -> dict[str, Tensor]:
+        """gt_boxes: per-sample (M,7) boxes in the receiver frame; gt_weights: their (M,) loss weights
+        (None: 1).  Returns {'total','cls','reg','dir'}."""
         return self.anchor_head.loss(out, [torch.as_tensor(np.asarray(g) if not isinstance(g, Tensor) else g)
-                                           for g in gt_boxes])
+                                           for g in gt_boxes], gt_weights)
 
     def decode(self, out: HeadOutput, score_threshold: float = 0.1, nms_iou: float = 0.15,
                max_boxes: int = 100, pre_nms: int = 1000) -> list[Detections]:

@@ -118,7 +118,7 @@ def _parts(detector) -> dict[str, Part]:
     grid = cfg.grid
     ny, nx = grid.ny, grid.nx
     H, W = grid.map_shape
-    C = cfg.channels
+    C = detector.map_channels
     det_cls = type(detector)
     head_modules = tuple(m for m in (detector.rpn, detector.anchor_head) if m is not None)
     backbone = detector.backbone

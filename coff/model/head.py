@@ -62,8 +62,13 @@ class AnchorHead(nn.Module):
         """fused (B, C, H, W) -> HeadOutput."""
         return HeadOutput(self.conv_cls(fused), self.conv_reg(fused), self.conv_dir(fused))
 
-    def loss(self, out: HeadOutput, gt_boxes: list[Tensor]) -> dict[str, Tensor]:
-        """Focal + smooth-L1 (sin-difference) + direction CE, each normalised by the positives."""
+    def loss(self, out: HeadOutput, gt_boxes: list[Tensor], gt_weights: list[Tensor] | None = None
+             ) -> dict[str, Tensor]:
+        """Focal + smooth-L1 (sin-difference) + direction CE, each normalised by the positives.
+
+        ``gt_weights``: per-sample (M,) weights of the GT boxes (None: all 1); an anchor that learns a box
+        counts with that box's weight in every term (``train.sender_only_weight``), negatives with 1.
+        """
         cfg = self.cfg
         cls, reg, direction = out.flat()  # (B, K), (B, K, 7), (B, K, 2)
         targets = [assign_targets(self.anchors, self.anchors_bev, gt.to(cls.device, torch.float32).reshape(-1, 7),
@@ -73,14 +78,27 @@ class AnchorHead(nn.Module):
         dir_targets = torch.stack([t.direction for t in targets])  # (B, K)
         pos, cared = labels == 1, labels >= 0
         num_pos = pos.sum().clamp(min=1).to(cls.dtype)
+        weight = self._anchor_weights(targets, gt_weights, pos, cls.dtype)  # (B, K)
 
         focal = sigmoid_focal_loss(cls, pos.to(cls.dtype), cfg.focal_alpha, cfg.focal_gamma)
-        cls_loss = (focal * cared).sum() / num_pos
+        cls_loss = (focal * cared * weight).sum() / num_pos
         pred, target = sin_difference(reg[pos], reg_targets[pos])  # (P, 7) each
-        reg_loss = smooth_l1(pred, target, cfg.smooth_l1_beta).sum() / num_pos
-        dir_loss = F.cross_entropy(direction[pos], dir_targets[pos], reduction="sum") / num_pos
+        reg_loss = (smooth_l1(pred, target, cfg.smooth_l1_beta).sum(dim=1) * weight[pos]).sum() / num_pos
+        dir_loss = (F.cross_entropy(direction[pos], dir_targets[pos], reduction="none") * weight[pos]).sum() / num_pos
         total = cfg.cls_weight * cls_loss + cfg.reg_weight * reg_loss + cfg.dir_weight * dir_loss
         return {"total": total, "cls": cls_loss.detach(), "reg": reg_loss.detach(), "dir": dir_loss.detach()}
+
+    @staticmethod
+    def _anchor_weights(targets, gt_weights: list[Tensor] | None, pos: Tensor, dtype) -> Tensor:
+        """(B, K) loss weight of each anchor: its matched box's weight where positive, else 1."""
+        weight = torch.ones(pos.shape, dtype=dtype, device=pos.device)
+        if gt_weights is None:
+            return weight
+        for b, (t, w) in enumerate(zip(targets, gt_weights)):
+            if len(w):
+                w = w.to(pos.device, dtype)
+                weight[b, pos[b]] = w[t.matched[pos[b]]]
+        return weight
 
     @torch.no_grad()
     def decode(self, out: HeadOutput, score_threshold: float = 0.1, nms_iou: float = 0.15,

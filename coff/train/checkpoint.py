@@ -90,18 +90,27 @@ def load_weights(path: str | Path, model: nn.Module) -> bool:
     """Initialise from another run's weights (a checkpoint dir or a .safetensors file).
 
     Weights without a wire codec may start a model that has one: the codec is left to the caller
-    (its PCA start).  Returns whether the codec still needs that start.
+    (its PCA start).  Weights without provmax's provenance module (F-Cooper's) may start a model that
+    has one: it keeps its start, a zero correction, so the model begins as F-Cooper.  Extractor-split
+    weights start a split "block1" model, their RPN's first block moved before fusion (a fresh codec).
+    Returns whether the codec still needs its start.
     """
+    from coff.model.backbone import block1_split_tensors
     from coff.model.detector import resolve_weights
 
     file, config = resolve_weights(path)
     if not file.is_file():
         raise FileNotFoundError(f"--init weights not found: {file}")
     tensors = read_tensors(file, config if config.is_file() else None, str(next(model.parameters()).device))
+    if model.cfg.split == "block1" and any(k.startswith("rpn.block1.") for k in tensors):
+        tensors = block1_split_tensors(tensors)  # extractor-split weights start the later cut
     codec = getattr(model, "codec", None)
     fresh_codec = codec is not None and not any(k.startswith("codec.") for k in tensors)
     if fresh_codec:
         tensors = {**tensors, **{f"codec.{k}": v for k, v in codec.state_dict().items()}}
+    provenance = getattr(model, "provenance", None)
+    if provenance is not None and not any(k.startswith("provenance.") for k in tensors):
+        tensors = {**tensors, **{f"provenance.{k}": v for k, v in provenance.state_dict().items()}}
     load_tensors(model, tensors, file)
     return fresh_codec
 

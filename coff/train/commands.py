@@ -17,7 +17,8 @@ def add_commands(subparsers) -> None:
                                           "or DDP with: torchrun --nproc_per_node N -m coff.cli train ...")
     p.add_argument("--data", required=True, type=Path,
                    help="dataset root with train/ and validate/ (OPV2V layout, V2V4Real, V2XSet; KITTI training/)")
-    p.add_argument("--fusion", default="fcooper", choices=("ego", "early", "fcooper", "coff", "coff_noenh", "attfuse"),
+    p.add_argument("--fusion", default="fcooper",
+                   choices=("ego", "early", "fcooper", "coff", "coff_noenh", "attfuse", "provmax"),
                    help="map the head is trained on (default fcooper = maxout)")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG_PATH,
                    help="YAML with model:, train: and optional fusion: sections")

@@ -130,12 +130,34 @@ def training_boxes(frame: CoopFrame, grid: BEVGrid, fusion: str, min_points: int
     return seen_boxes(frame, grid, min_points, receiver_only=fusion == "ego")
 
 
+def sender_only_weights(frame: CoopFrame, grid: BEVGrid, fusion: str, min_points: int, weight: float) -> np.ndarray:
+    """(M,) float32 loss weights of :func:`training_boxes`' boxes: ``weight`` for a car only a sender sees.
+
+    Only a cooperative method can learn such a car, so ego's boxes (its own cloud's) all weigh 1, as do
+    the boxes of frames without visibility information.
+    """
+    boxes = frame.gt_in_receiver_frame()
+    keep = _counted(frame, boxes, grid, min_points, receiver_only=fusion == "ego")
+    visibility = frame.gt.visibility
+    weights = np.ones(int(keep.sum()), dtype=np.float32)
+    if fusion == "ego" or weight == 1.0 or not visibility or min_points <= 0:
+        return weights
+    own = np.asarray(visibility.get(frame.receiver.cav_id, np.zeros(len(boxes), dtype=np.int64)))[keep]
+    weights[own == 0] = weight  # counted, so some sender has >= min_points on it
+    return weights
+
+
 def seen_boxes(frame: CoopFrame, grid: BEVGrid, min_points: int = 1, receiver_only: bool = False) -> np.ndarray:
     """(M, 7) float32 receiver-frame GT boxes with the centre inside the grid and >= ``min_points`` points
     in any agent's cloud (``receiver_only``: in the receiver's).  Frames without visibility
     information keep every box inside the grid.
     """
     boxes = frame.gt_in_receiver_frame()
+    return boxes[_counted(frame, boxes, grid, min_points, receiver_only)].astype(np.float32)
+
+
+def _counted(frame: CoopFrame, boxes: np.ndarray, grid: BEVGrid, min_points: int, receiver_only: bool) -> np.ndarray:
+    """(M,) bool: the receiver-frame boxes :func:`seen_boxes` keeps."""
     keep = grid.contains(boxes[:, :2]) if len(boxes) else np.zeros(0, dtype=bool)
     visibility = frame.gt.visibility
     if visibility and min_points > 0:
@@ -145,7 +167,7 @@ def seen_boxes(frame: CoopFrame, grid: BEVGrid, min_points: int = 1, receiver_on
             ids = [a.cav_id for a in frame.agents if a.cav_id in visibility]
             seen = np.max(np.stack([visibility[i] for i in ids]), axis=0) if ids else np.zeros(len(boxes))
         keep &= np.asarray(seen) >= min_points
-    return boxes[keep].astype(np.float32)
+    return keep
 
 
 def epoch_batches(num_frames: int, batch_size: int, seed: int, epoch: int,

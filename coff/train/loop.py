@@ -38,7 +38,8 @@ from coff.model.head import HeadOutput
 from coff.model.device import resolve_device
 from coff.train import checkpoint as ckpt
 from coff.data.cache import cached
-from coff.train.dataset import Realism, TrainFrames, collate_frames, epoch_batches, seen_boxes, training_boxes
+from coff.train.dataset import (Realism, TrainFrames, collate_frames, epoch_batches, seen_boxes, sender_only_weights,
+                                training_boxes)
 from coff.train.distributed import DistInfo, barrier, broadcast_buffers, init_from_env
 
 log = logging.getLogger("coff.train.loop")
@@ -57,19 +58,24 @@ class FrameLoss(nn.Module):
     """
 
     def __init__(self, detector: CooperativeDetector, fusion: str, fusion_cfg, min_points: int = 1,
-                 precision: str = "fp32"):
+                 precision: str = "fp32", sender_only_weight: float = 1.0):
         super().__init__()
         self.detector, self.fusion, self.fusion_cfg, self.min_points = detector, fusion, fusion_cfg, min_points
         self.bf16 = precision == "bf16"
+        self.sender_only_weight = sender_only_weight
 
     def forward(self, frames: list[CoopFrame]) -> dict[str, Tensor]:
         with torch.autocast(self.detector.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             maps = torch.stack([fused_map(self.detector, f, self.fusion, self.fusion_cfg) for f in frames])
             out = self.detector.head(maps)  # (B, C, H, W) maps in, raw head maps out
         out = HeadOutput(out.cls.float(), out.reg.float(), out.dir.float())
-        gt = [torch.from_numpy(training_boxes(f, self.detector.cfg.grid, self.fusion, self.min_points))
-              for f in frames]
-        return self.detector.loss(out, gt)
+        grid = self.detector.cfg.grid
+        gt = [torch.from_numpy(training_boxes(f, grid, self.fusion, self.min_points)) for f in frames]
+        if self.sender_only_weight == 1.0:
+            return self.detector.loss(out, gt)
+        weights = [torch.from_numpy(sender_only_weights(f, grid, self.fusion, self.min_points, self.sender_only_weight))
+                   for f in frames]
+        return self.detector.loss(out, gt, weights)
 
 
 @dataclass
@@ -178,6 +184,9 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
     environment.  Ctrl-C / SIGTERM: see the module docstring (raises TrainingInterrupted)."""
     if fusion not in TRAINABLE_METHODS:
         raise ValueError(f"--fusion must be one of {TRAINABLE_METHODS}, got {fusion!r}")
+    if fusion == "provmax" and model_cfg.provenance_hidden is None:
+        raise ValueError("--fusion provmax learns a provenance module: set model.provenance_hidden in the config "
+                         "(coff/configs/retrain_360_provmax.yaml)")
     if len(train_frames) == 0:
         raise ValueError("no training frames")
     out_dir = Path(out_dir)
@@ -201,7 +210,8 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, train_frames: Sequence
     if fresh_codec:
         fit_codec(detector, train_frames, train_cfg.codec_pca_frames)
     frozen = freeze(detector, train_cfg.freeze)
-    objective = FrameLoss(detector, fusion, fusion_cfg, train_cfg.min_points, train_cfg.precision)
+    objective = FrameLoss(detector, fusion, fusion_cfg, train_cfg.min_points, train_cfg.precision,
+                          train_cfg.sender_only_weight)
     step_module: nn.Module = objective
     if info.enabled:
         step_module = nn.parallel.DistributedDataParallel(

@@ -249,7 +249,7 @@ def run_receiver(cfg: ReceiverConfig) -> int:
     clock = Clock(cfg.clock)
     detector = load_detector(cfg.weights, cfg.device)
     calibrate_int8(detector, dataset, cfg.scenario, cfg.cav, stamps,
-                   lambda own: detector.head(_as_if_fused(cfg, own)[None]))
+                   lambda own: detector.head(_as_if_fused(cfg, detector, own)[None]))
     (out / "predictions").mkdir(parents=True, exist_ok=True)
     own_key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
     all_keys = data_key(cfg.scenario, "*", cfg.key_template)
@@ -288,13 +288,13 @@ def _reuse_ms(cfg: ReceiverConfig) -> float:
     return 0.0 if cfg.fusion == "ego" else min(cfg.reuse_ms, cfg.checks.window_ms)
 
 
-def _as_if_fused(cfg: ReceiverConfig, own: torch.Tensor) -> torch.Tensor:
+def _as_if_fused(cfg: ReceiverConfig, detector, own: torch.Tensor) -> torch.Tensor:
     """The own map fused with itself, as if from a sender at the receiver's pose: an input on the scale of the
     fused maps the head reads (CoFF's X and Y scale them), for the int8 calibration before any sender is heard."""
     if cfg.fusion == "ego":
         return own
     everywhere = torch.ones(own.shape[1:], dtype=torch.bool, device=own.device)
-    return build_fusion(cfg.fusion, cfg.fusion_cfg).fuse(own, [own], [everywhere])
+    return build_fusion(cfg.fusion, cfg.fusion_cfg, detector).fuse(own, [own], [everywhere])
 
 
 def _make_checker(cfg: ReceiverConfig, detector, dataset, stamps: list[str],
@@ -357,7 +357,8 @@ def _fuse_detect(cfg: ReceiverConfig, detector, own_map: torch.Tensor, accepted:
     seconds["warp"] = time.perf_counter() - t0
     method = cfg.fusion if accepted else "ego"
     t0 = time.perf_counter()
-    fused, _ = build_fusion(method, cfg.fusion_cfg).fuse_with_info(own_map, list(warped), list(masks))  # (C, H, W)
+    fused, _ = build_fusion(method, cfg.fusion_cfg, detector).fuse_with_info(own_map, list(warped),
+                                                                      list(masks))  # (C, H, W)
     seconds["fuse"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     out = detector.head(fused[None])  # the RPN runs here with split "extractor"

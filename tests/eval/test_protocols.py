@@ -41,6 +41,22 @@ def test_per_method_uses_each_methods_weights_and_alignment(tmp_path):
     assert set(forced.align.values()) == {"features"}
 
 
+def test_an_optional_method_runs_only_where_its_weights_are_found(tmp_path):
+    from coff.fusion.pipeline import METHODS, OPTIONAL_METHODS
+
+    for k, name in enumerate(sorted({METHOD_WEIGHTS[m] for m in METHODS})):
+        _save(tmp_path / name, "features", k)
+    without, _ = load_weight_set("per-method", weights_dir=tmp_path)
+    names = [v.name for v in build_variants(FusionConfig(), EvalConfig(), without) if v.group == "main"]
+    assert names == list(METHODS) and not set(OPTIONAL_METHODS) & set(without.method_key)
+    _save(tmp_path / "provmax", "features", 99)
+    found, _ = load_weight_set("per-method", weights_dir=tmp_path)
+    names = [v.name for v in build_variants(FusionConfig(), EvalConfig(), found) if v.group == "main"]
+    assert names == [*METHODS, "provmax"] and found.key("provmax") == "provmax"
+    paper, _ = load_weight_set("paper", weights=tmp_path / "fcooper", trained_weights="none")
+    assert "provmax" not in [v.name for v in build_variants(FusionConfig(), EvalConfig(), paper)]
+
+
 def test_paper_protocol_runs_one_extractor_for_every_method(tmp_path):
     _save(tmp_path / "one", "points", 0)
     _save(tmp_path / "trained", "points", 1)
@@ -57,7 +73,7 @@ def test_broadcast_runs_what_a_vehicle_runs_with_equal_budgets_and_the_nodes_mes
     import argparse
 
     from coff.eval.commands import _configs
-    from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS
+    from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS, OPTIONAL_METHODS
     import yaml
 
     from coff.model.detector import resolve_weights
@@ -73,6 +89,8 @@ def test_broadcast_runs_what_a_vehicle_runs_with_equal_budgets_and_the_nodes_mes
     # the shipped files: one budget for every method, a codec exactly where a map is sent, the 360-degree grid
     budgets = set()
     for method, name in BROADCAST_METHOD_WEIGHTS.items():
+        if method in OPTIONAL_METHODS and not resolve_weights(name)[0].is_file():
+            continue  # an optional method that ships no weights (coff eval leaves it out)
         cfg = yaml.safe_load(resolve_weights(name)[1].read_text())
         budgets.add(cfg["train"]["total_steps"])
         assert cfg["model"]["grid"]["x_range"] == [-70.4, 70.4], name
