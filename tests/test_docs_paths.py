@@ -71,3 +71,37 @@ def test_the_heading_rule_finds_what_it_should():
     text = "## Receiver (issue #27)\n```bash\n# issue #3 in a shell comment\n```\n### Step 2 of #12\n## Speed, see #27 in the text\n"
     assert issue_headings(text) == [(1, "## Receiver (issue #27)"), (5, "### Step 2 of #12"),
                                     (6, "## Speed, see #27 in the text")]
+
+
+# A section another document sends the reader to: docs/x.md, "Heading" or docs/x.md ("Heading").
+SECTION_REFERENCE = re.compile(r"((?:docs/)?[\w.-]+\.md)(?:,|\s*\()\s*\"([^\"]{3,80})\"")
+
+
+def _plain(text: str) -> str:
+    return " ".join(text.replace("`", "").split()).lower()
+
+
+def broken_section_references(text: str) -> list[tuple[str, str]]:
+    """(document, section) of every quoted section reference whose document has no such heading."""
+    broken = []
+    for match in SECTION_REFERENCE.finditer(text):
+        name, section = match.group(1), match.group(2)
+        target = ROOT / name if "/" in name or (ROOT / name).is_file() else ROOT / "docs" / name
+        headings = [_plain(line.lstrip("#")) for line in target.read_text().splitlines() if line.startswith("#")] \
+            if target.is_file() else []
+        if not any(_plain(section) in heading for heading in headings):
+            broken.append((name, section))
+    return broken
+
+
+@pytest.mark.parametrize("doc", DOCUMENTS, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_every_section_a_doc_sends_the_reader_to_exists(doc: Path):
+    broken = broken_section_references(doc.read_text())
+    assert not broken, f"{doc.relative_to(ROOT).as_posix()} names sections that are not there: {broken}"
+
+
+def test_the_section_rule_finds_what_it_should():
+    assert broken_section_references('see docs/training.md, "The sender-cell levers"') == []
+    assert broken_section_references('docs/benchmarks.md ("Where a sender\'s\ncells are lost")') == []
+    assert broken_section_references('docs/training.md, "No such section"') == [("docs/training.md", "No such section")]
+    assert broken_section_references('docs/nothing.md, "Anything"') == [("docs/nothing.md", "Anything")]
