@@ -57,6 +57,7 @@ train:
   seed: 0
   augment: true
   min_points: 1
+  sender_only_weight: 1.0
   max_senders: null
   val_every: 75
   val_frames: 108
@@ -73,9 +74,9 @@ train:
   cache_gb: 5.0
   freeze: []
   codec_pca_frames: 16
-  precision: fp32
-  init: attfuse_c32
-  total_steps: 3800
+  precision: bf16
+  init: attfuse (coff/weights/attfuse at commit 598c2bf, 3,800 steps)
+  total_steps: 4100
 fusion:
   s_mode: relative
   t1: 0.15
@@ -93,4 +94,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: attfuse
-weights_sha256: ef9a24c1e373244966154cb8ead09c8419e55bb12b9ccef4ec0cbeba199081a2
+weights_sha256: b49d4cebade91afa8b18e63f14450c1eb439d4cd6220522e9760e5c2bdd06593

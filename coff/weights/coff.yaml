@@ -57,6 +57,7 @@ train:
   seed: 0
   augment: true
   min_points: 1
+  sender_only_weight: 1.0
   max_senders: null
   val_every: 75
   val_frames: 108
@@ -73,9 +74,9 @@ train:
   cache_gb: 5.0
   freeze: []
   codec_pca_frames: 16
-  precision: fp32
-  init: coff_c32
-  total_steps: 3800
+  precision: bf16
+  init: coff (coff/weights/coff at commit 598c2bf, 3,800 steps)
+  total_steps: 4100
 fusion:
   s_mode: relative
   t1: 0.15
@@ -93,4 +94,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff
-weights_sha256: 41c29ee2a522b5b6b0c922b8590ae3bf38ad727f53d99f41c4aa643d1de5ecb9
+weights_sha256: 5e0842cb077a95127282eb14984f24695860ac8e95d2f9c9fca0e6cb62a43a44

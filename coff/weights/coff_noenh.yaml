@@ -57,6 +57,7 @@ train:
   seed: 0
   augment: true
   min_points: 1
+  sender_only_weight: 1.0
   max_senders: null
   val_every: 75
   val_frames: 108
@@ -73,9 +74,9 @@ train:
   cache_gb: 5.0
   freeze: []
   codec_pca_frames: 16
-  precision: fp32
-  init: coff_noenh_c32
-  total_steps: 3800
+  precision: bf16
+  init: coff_noenh (coff/weights/coff_noenh at commit 598c2bf, 3,800 steps)
+  total_steps: 4100
 fusion:
   s_mode: relative
   t1: 0.15
@@ -93,4 +94,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff_noenh
-weights_sha256: 2c171602250d01d107c1c8fa60dd297f482e8272df59c32feef611d75d64d711
+weights_sha256: 564daff07cac3027380e30eaa9da45523470bc31a8013b754fd76946e9a1a82c

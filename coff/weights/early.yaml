@@ -56,6 +56,7 @@ train:
   seed: 0
   augment: true
   min_points: 1
+  sender_only_weight: 1.0
   max_senders: null
   val_every: 75
   val_frames: 108
@@ -72,9 +73,9 @@ train:
   cache_gb: 5.0
   freeze: []
   codec_pca_frames: 16
-  precision: fp32
-  init: early_3500
-  total_steps: 3800
+  precision: bf16
+  init: early (coff/weights/early at commit 598c2bf, 3,800 steps)
+  total_steps: 4100
 fusion:
   s_mode: relative
   t1: 0.15
@@ -92,4 +93,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: early
-weights_sha256: e354a7bbfd6af80055f927daf121bb96ebd7eba2fae5e8f8e6f6dba0d4e7d6a8
+weights_sha256: 939504e02628a3eaf8e76b9ccdabba81d83816e4c165a51a22a36ccedaaebb91

@@ -56,6 +56,7 @@ train:
   seed: 0
   augment: true
   min_points: 1
+  sender_only_weight: 1.0
   max_senders: null
   val_every: 75
   val_frames: 108
@@ -72,9 +73,9 @@ train:
   cache_gb: 5.0
   freeze: []
   codec_pca_frames: 16
-  precision: fp32
-  init: ego_3500
-  total_steps: 3800
+  precision: bf16
+  init: ego (coff/weights/ego at commit 598c2bf, 3,800 steps)
+  total_steps: 4100
 fusion:
   s_mode: relative
   t1: 0.15
@@ -92,4 +93,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: ego
-weights_sha256: 1a62602b9d9e84840a18aa78e05d61a0188ab6b07873d852be09b0d35475c2a7
+weights_sha256: 09ae9d7d5b56573ea91592ea7be0d2bcb714e118a5efbd671f21f15fa71f3f21

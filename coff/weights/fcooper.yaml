@@ -73,9 +73,9 @@ train:
   cache_gb: 5.0
   freeze: []
   codec_pca_frames: 16
-  precision: fp32
-  init: fcooper_c32
-  total_steps: 3800
+  precision: bf16
+  init: fcooper (coff/weights/fcooper at commit 598c2bf, 3,800 steps)
+  total_steps: 4100
 fusion:
   s_mode: relative
   t1: 0.15
@@ -93,4 +93,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: fcooper
-weights_sha256: c2fade09f287422efc66d7302df7603a66501fb153c754c10b0600af723f84d8
+weights_sha256: 1d0ce3873ce123b5aca236134dfbcf5aa2332d8f6b8ef847f161839698464527

@@ -397,8 +397,11 @@ def test_bf16_head_maps_stay_close_to_torch_and_keep_the_boxes(tmp_path, monkeyp
     assert all(d <= BF16_ATOL for d in diffs.values()), diffs
     assert max(diffs.values()) > 1e-4  # it did run in bf16, not f32
     assert len(dets.boxes) >= 10 and abs(len(dets_bf.boxes) - len(dets.boxes)) <= 2  # measured: 67 and 67
-    np.testing.assert_allclose(dets_bf.scores[:10], dets.scores[:10], atol=0.02)  # measured: within 0.003
-    np.testing.assert_allclose(dets_bf.boxes[:10, :2], dets.boxes[:10, :2], atol=0.2)
+    # the same top boxes, matched by centre (two boxes of near-equal score may swap places in bf16)
+    gap = np.linalg.norm(dets.boxes[:10, None, :2] - dets_bf.boxes[None, :, :2], axis=2)  # (10, n_bf)
+    nearest = gap.argmin(axis=1)
+    assert gap[np.arange(10), nearest].max() <= 0.2
+    np.testing.assert_allclose(dets_bf.scores[nearest], dets.scores[:10], atol=0.02)  # measured: within 0.003
 
 
 def test_bf16_is_refused_on_onnxruntime_and_checked_by_name(make_detector):
