@@ -20,7 +20,7 @@ from coff.eval.records import PROTOCOLS, EvalConfig, Variant
 from coff.fusion.config import S_MODES, FusionConfig
 from coff.fusion.pipeline import BROADCAST_METHOD_WEIGHTS, METHOD_WEIGHTS, METHODS, OPTIONAL_METHODS, trained_alignment
 from coff.geometry.grid import BEVGrid
-from coff.model.detector import load_detector
+from coff.model.detector import load_detector, resolve_weights
 
 TRAINED = "coff_trained"  # the paper protocol's extra column: CoFF on CoFF-trained weights
 X_PARAMS = ("t1", "t2", "c1", "c2", "x_max")  # the X constants the sensitivity study scales
@@ -74,8 +74,6 @@ def weights_path(name: str, weights_dir: Path | None) -> str | Path:
 
 def weights_found(name: str, weights_dir: Path | None) -> bool:
     """Whether :func:`weights_path` names weights that exist (an optional method runs only then)."""
-    from coff.model.detector import resolve_weights
-
     return resolve_weights(weights_path(name, weights_dir))[0].is_file()
 
 

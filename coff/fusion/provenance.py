@@ -19,7 +19,6 @@ import torch
 from torch import Tensor
 
 from coff.fusion.base import FeatureFusion, FusionInfo, fuse_stacked, occupied_cells
-from coff.fusion.maxout import masked_max
 from coff.model.provenance import MAX_SENDERS_SCALE, ProvenanceAdapter
 
 
@@ -31,8 +30,10 @@ def senders_max(senders: Tensor, masks: Tensor) -> Tensor:
 def provenance_fuse(adapter: ProvenanceAdapter, receiver: Tensor, senders: Tensor, masks: Tensor) -> Tensor:
     """(C, H, W) receiver, (K, C, H, W) warped senders, (K, H, W) bool masks -> (C, H, W) fused map."""
     channels = receiver.shape[0]
-    maxed = masked_max(receiver, list(senders), list(masks))  # F-Cooper's map
     theirs = senders_max(senders, masks)
+    covered = masks.any(dim=0)
+    # F-Cooper's map from the senders' max, not a second pass over every sender (maps are >= 0)
+    maxed = torch.where(covered[None], torch.maximum(receiver, theirs), receiver)
     own_flat, theirs_flat = receiver.reshape(channels, -1), theirs.reshape(channels, -1)
     own_occupied, their_occupied = occupied_cells(own_flat), occupied_cells(theirs_flat)
     covering = masks.reshape(masks.shape[0], -1).sum(dim=0)  # (H*W,) senders covering each cell
