@@ -20,17 +20,19 @@ Three runs of the same command, the same .venv python, the same data and thread 
     (a) old      the code of ``--commit`` (default 95e043d, the last commit before the runtime), checked
                  out with ``git worktree add --detach`` into a temporary folder and run with
                  ``PYTHONPATH=<that folder> python -m coff.cli eval ...`` (removed at the end)
-    (b) torch    the working tree, ``--backend torch``
+    (b1) torch, one process  the working tree, ``--backend torch --workers 1`` (skip: ``--no-one-process``)
+    (b) torch    the working tree, ``--backend torch`` (this and the rows below: ``--workers auto``, the default)
     (c) auto     the working tree, ``--backend auto`` (each part on the runtime it times faster here)
     (d) auto bf16  the working tree, ``--backend auto --precision bf16`` (where the CPU has bfloat16)
     (e) auto int8  the working tree, ``--backend auto --precision int8`` (the extractor and the RPN + head
                  quantised; its untimed warm-up runs the 8 frames whose inputs calibrate them, so the timed
                  run loads the cached graphs)
 
-Each is run once untimed on one frame (int8: eight) first (``--max-frames 1``: bytecode of the checked-out tree, the
-runtime's graph export into its cache, the data in the page cache), then ``--repeats`` times, the three
-interleaved (the order rotates); the table gives the median wall seconds of the whole command (start
-to exit), the eval's own ``seconds`` from metrics.json, and ``x`` = (a)'s median / this median.
+Each is run once untimed on 8 frames per thread first (as many workers as the timed run: each worker
+times and caches its own runtime choice; bytecode of the checked-out tree, the runtime's graph export
+into its cache, the data in the page cache), then ``--repeats`` times, all interleaved (the order
+rotates); the table gives the median wall seconds of the whole command (start to exit), the eval's own
+``seconds`` from metrics.json, and ``x`` = (a)'s median / this median.
 
 The two commits may ship weights on different grids (before the runtime: the front grid; after it, the
 360-degree one, about twice the cells): each row prints the grid of its weights, read from its
@@ -82,7 +84,7 @@ def _env(tree: Path, threads: int) -> dict:
     return {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
 
 
-def eval_command(args, out: Path, backend: str | None, frames: int) -> list[str]:
+def eval_command(args, out: Path, backend: str | None, frames: int, workers: str | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "coff.cli", "eval", "--data", str(Path(args.data).resolve()), "--split", args.split,
            "--out", str(out), "--no-studies", "--bootstrap", "0", "--max-frames", str(frames), "--device", "cpu"]
     if args.same_weights:
@@ -90,12 +92,14 @@ def eval_command(args, out: Path, backend: str | None, frames: int) -> list[str]
     if backend is not None:
         name, _, precision = backend.partition(" ")
         cmd += ["--backend", name] + (["--precision", precision] if precision else [])
+    if workers is not None:
+        cmd += ["--workers", workers]
     return cmd
 
 
 def run_eval(args, run: dict, out: Path, frames: int) -> float:
     """Wall seconds of one `coff eval` of ``run`` (its tree on PYTHONPATH), from a neutral folder."""
-    cmd = eval_command(args, out, run["backend"], frames)
+    cmd = eval_command(args, out, run["backend"], frames, run.get("workers"))
     t0 = time.perf_counter()
     done = subprocess.run(cmd, env=_env(run["tree"], args.threads), cwd=out.parent, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -149,7 +153,9 @@ def main() -> int:
                              "coff/weights, extracted with git archive)")
     parser.add_argument("--threads", type=int, default=2, help="OMP_NUM_THREADS of every run (torch and runtimes)")
     parser.add_argument("--repeats", type=int, default=1, help="timed runs of each, interleaved")
-    parser.add_argument("--no-warmup", action="store_true", help="skip the untimed one-frame run of each")
+    parser.add_argument("--no-warmup", action="store_true", help="skip the untimed warm-up run of each")
+    parser.add_argument("--no-one-process", action="store_true",
+                        help="skip (b1), the working tree with --workers 1 (the others run the default, auto)")
     args = parser.parse_args()
     commit = _git("rev-parse", "--verify", f"{args.commit}^{{commit}}")
     head = _git("rev-parse", "--short", "HEAD") + (" + uncommitted changes" if _git("status", "--porcelain",
@@ -167,6 +173,10 @@ def main() -> int:
             runs = [{"label": "(a) old", "code": commit[:10], "tree": tree, "backend": None},
                     {"label": "(b) torch", "code": head, "tree": ROOT, "backend": "torch"},
                     {"label": "(c) auto", "code": head, "tree": ROOT, "backend": "auto"}]
+            if not args.no_one_process:  # the working tree in one process: what --workers adds
+                runs[1:1] = [{"label": "(b1) torch, one process", "code": head, "tree": ROOT, "backend": "torch",
+                              "workers": "1"}]
+            from coff.eval.parallel import MIN_FRAMES_PER_WORKER
             from coff.model.export import warm_up_calls
             from coff.model.runtime import bf16_supported
 
@@ -176,9 +186,12 @@ def main() -> int:
             for k, run in enumerate(runs):
                 run["out"], run["walls"] = tmp / f"run{k}", []
                 run["out"].mkdir()
-                if not args.no_warmup:  # int8: the frames whose inputs calibrate its graphs, then cached
+                if not args.no_warmup:
+                    # As many workers as the timed run (each times and caches its own runtime choice at one
+                    # thread), and in int8 the frames whose inputs calibrate each worker's graphs, then cached.
                     precision = (run["backend"] or "").partition(" ")[2] or "fp32"
-                    run_eval(args, run, run["out"] / "warmup", warm_up_calls(precision))
+                    frames = max(warm_up_calls(precision), MIN_FRAMES_PER_WORKER) * args.threads
+                    run_eval(args, run, run["out"] / "warmup", frames)
             for r in range(args.repeats):
                 for run in runs[r % len(runs):] + runs[:r % len(runs)]:  # rotate who goes first
                     wall = run_eval(args, run, run["out"] / f"timed{r}", args.frames)
@@ -191,12 +204,15 @@ def main() -> int:
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=ROOT, capture_output=True)
             subprocess.run(["git", "worktree", "prune"], cwd=ROOT, capture_output=True)
-    old, torch_run = runs[0], runs[1]
+    old = runs[0]
+    torch_run = next(r for r in runs if r["label"] == "(b) torch")
+    auto_run = next(r for r in runs if r["label"] == "(c) auto")
     print("\n| run | code | backend | grid of the weights | region | weights | wall s (median) | eval's own s | "
           "x vs (a) | AP@0.5 max diff vs (a), points | vs (b) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for run in runs:
-        backend = run["backend"] or "eager torch (no runtime)"
+        backend = (run["backend"] or "eager torch (no runtime)") + (f", --workers {run['workers']}"
+                                                                   if run.get("workers") else "")
         if backend.startswith("auto"):
             from coff.model.runtime import resolve_backend  # the working tree's choice (imports no torch)
 
@@ -209,8 +225,8 @@ def main() -> int:
     print("|---|" + "---|" * len(METHODS))
     for run in runs:
         print(f"| {run['label']} | " + " | ".join(f"{run['ap'][m]:.1f}" for m in METHODS) + " |")
-    same_grid = old["grid"] == runs[2]["grid"]
-    speed = old["wall"] / runs[2]["wall"]
+    same_grid = old["grid"] == auto_run["grid"]
+    speed = old["wall"] / auto_run["wall"]
     print(f"\nTarget (issue #27): (c) >= {TARGET_X:g}x faster than (a): {speed:.2f}x "
           f"{'ok' if speed >= TARGET_X else '**MISSED**'}"
           + ("" if same_grid else " -- the grids differ: read it with --same-weights for the code alone"))

@@ -28,6 +28,7 @@ def _add_eval(subparsers) -> None:
     add_dataset_arguments(p)
     add_channel_arguments(p)
     _common(p)
+    _add_workers(p)
     p.set_defaults(func=cmd_eval)
 
 
@@ -69,6 +70,7 @@ def _add_reproduce(subparsers) -> None:
     p.add_argument("--studies", action="store_true",
                    help="also run the Y / X sensitivity and 1-3 sender studies (3x slower; the demo has them)")
     _common(p)
+    _add_workers(p)
     p.set_defaults(func=cmd_reproduce)
 
 
@@ -104,7 +106,26 @@ def _add_demo(subparsers) -> None:
     p.add_argument("--scenarios-per-row", type=int, default=3)
     p.add_argument("--frames", type=int, default=3, help="frames per scenario")
     _common(p)
+    _add_workers(p)
     p.set_defaults(func=cmd_demo)
+
+
+def _workers(text: str) -> str | int:
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1 or auto, got {text!r}")
+    return value
+
+
+def _add_workers(p) -> None:
+    p.add_argument("--workers", type=_workers, default="auto",
+                   help="processes that share the frames, one thread each by default (auto: one per CPU on a CPU "
+                        "with >= 8 frames each, one on CUDA; docs/usage.md)")
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -259,7 +280,8 @@ def _evaluate(args, data: Path, split: str, out: Path | None = None) -> dict:
                                     weights_dir=args.weights_dir, align=args.align,
                                     format=getattr(args, "format", "auto"), ego=getattr(args, "ego", None),
                                     perturbation=perturbation, defence=defence,
-                                    skip_first=perturbation.history_frames if perturbation else 0)
+                                    skip_first=perturbation.history_frames if perturbation else 0,
+                                    workers=getattr(args, "workers", 1))
     print(main_table(summary))
     print(f"wrote {paths['metrics']} and {paths['report']} ({len(paths) - 2} figures)")
     return summary

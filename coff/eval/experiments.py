@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from coff.channel.perturb import Perturbation
@@ -36,7 +37,8 @@ from coff.eval.ground_truth import counted_gt, in_sender_maps, receiver_points
 from coff.eval.protocols import TRAINED, WeightSet, build_variants, load_weight_set, paper_weights
 from coff.eval.received import arm_attack, deliver_on_link, received_frames, selected_senders
 from coff.eval.receiver_defence import FrameDefence
-from coff.eval.records import KINDS, EvalConfig, ExperimentRun, FrameRecord, Variant, scenario_kind
+from coff.eval.parallel import FramePool, WeightLoader, WorkerSetup, resolve_workers
+from coff.eval.records import KINDS, EvalConfig, ExperimentRun, FrameRecord, Showcase, Variant, scenario_kind
 from coff.eval.report import write_outputs
 from coff.eval.showcase import showcase
 from coff.eval.summaries import summarize
@@ -58,7 +60,7 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", ou
                    progress: bool = True, protocol: str = "per-method", weights_dir: Path | None = None,
                    align: str | None = None, format: str = "auto", ego: int | None = None,
                    perturbation: Perturbation | None = None, defence: DefenceConfig | None = None,
-                   skip_first: int = 0) -> tuple[dict, dict]:
+                   skip_first: int = 0, workers: str | int = 1) -> tuple[dict, dict]:
     """Load the protocol's weights, run every method on ``data/split``, write metrics.json, figures, report.md.
 
     ``protocol`` "per-method": each method on its own weights (``weights_dir`` or the shipped ones);
@@ -66,8 +68,10 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", ou
     ``format`` / ``ego`` open the split as :func:`coff.data.datasets.open_dataset` does.
     ``perturbation`` changes what the receiver gets; ``defence`` (None = the default, on) checks it;
     ``skip_first`` leaves out each scenario's first frames (those without the history a delay needs).
+    ``workers``: processes that share the frames (a number, or "auto": :func:`coff.eval.parallel.resolve_workers`).
     """
     from coff.data.datasets import open_dataset
+    from coff.model.runtime import default_backend, default_precision
 
     device = resolve_device(device)
     cfg, fusion_cfg = cfg or EvalConfig(), fusion_cfg or FusionConfig()
@@ -78,25 +82,36 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", ou
     perturbation = perturbation or Perturbation()
     defence = DefenceConfig() if defence is None else defence
     frames, n = received_frames(dataset, perturbation, skip_first, max_frames)
-    run = run_experiments(weight_set, frames, fusion_cfg, cfg, lidar_of=read_lidars(data, split, dataset.scenarios()),
-                          n_frames=n, progress=progress, perturbation=perturbation, defence=defence)
+    workers = resolve_workers(workers, device, n)
+    loader = WeightLoader(protocol, weights, trained_weights, weights_dir, device, align)
+    setup = WorkerSetup(loader, fusion_cfg, cfg, perturbation, defence, default_backend(), default_precision(),
+                        max(1, torch.get_num_threads() // workers))
     context = {"data": str(data), "split": split, **weights_context, "device": device,
                "perturbation": perturbation.to_dict(), "defence": dataclasses.asdict(defence),
-               "skip_first": skip_first, "attack_targets": perturbation.targets()}
-    summary = summarize(run, cfg, fusion_cfg, context)
-    return summary, write_outputs(run, summary, cfg, out)
+               "skip_first": skip_first, "attack_targets": perturbation.targets(), "workers": workers}
+    pool = FramePool(setup, workers, frame_result) if workers > 1 else None
+    try:
+        run = run_experiments(weight_set, frames, fusion_cfg, cfg, n_frames=n, progress=progress,
+                              lidar_of=read_lidars(data, split, dataset.scenarios()), perturbation=perturbation,
+                              defence=defence, pool=pool)
+        summary = summarize(run, cfg, fusion_cfg, context)
+        return summary, write_outputs(run, summary, cfg, out, draw=pool.draw if pool else None)
+    finally:
+        if pool is not None:
+            pool.close()
 
 
 def run_experiments(weights, frames: Iterable[CoopFrame], fusion_cfg: FusionConfig | None = None,
                     cfg: EvalConfig | None = None, trained_detector=None, lidar_of: dict[str, str] | None = None,
                     n_frames: int | None = None, progress: bool = True, perturbation: Perturbation | None = None,
-                    defence: DefenceConfig | None = None) -> ExperimentRun:
+                    defence: DefenceConfig | None = None, pool: FramePool | None = None) -> ExperimentRun:
     """One pass over ``frames``: every variant's detections cached per frame, plus showcases.
 
     ``weights`` is a :class:`~coff.eval.protocols.WeightSet`, or one detector (the paper protocol,
     with ``trained_detector`` as the optional CoFF-trained column).  ``frames`` are what the
     receiver gets; ``perturbation`` adds a PGD attack inside fusion and ``defence`` (None: off)
-    checks the cooperative methods (:func:`process_frame`).
+    checks the cooperative methods (:func:`process_frame`).  A ``pool`` (:mod:`coff.eval.parallel`) runs
+    the frames in its worker processes, on the weights it loaded as ``weights`` are.
     """
     fusion_cfg, cfg = fusion_cfg or FusionConfig(), cfg or EvalConfig()
     if not isinstance(weights, WeightSet):
@@ -107,19 +122,36 @@ def run_experiments(weights, frames: Iterable[CoopFrame], fusion_cfg: FusionConf
     variants = build_variants(fusion_cfg, cfg, weights)
     records, showcases, shown = [], [], {}
     start = time.perf_counter()
-    show_key = weights.key("fcooper")
-    for frame in tqdm(read_ahead(frames), total=n_frames, desc="eval frames", disable=not progress, unit="frame"):
-        record, encoded, senders = process_frame(weights, frame, variants, fusion_cfg, cfg,
-                                                 (lidar_of or {}).get(frame.scenario, ""), perturbation, defence)
+    frames, lidar_of = read_ahead(frames), lidar_of or {}
+    if pool is not None:
+        results = pool.results(frames, lidar_of)
+    else:
+        drawn: dict[str, int] = {}
+        results = (frame_result(weights, frame, variants, fusion_cfg, cfg, lidar_of.get(frame.scenario, ""),
+                                perturbation, defence, drawn) for frame in frames)
+    for record, show in tqdm(results, total=n_frames, desc="eval frames", disable=not progress, unit="frame"):
         records.append(record)
-        if senders and shown.get(record.kind, 0) < cfg.showcase_per_kind:
-            showcases.append(showcase(weights.detectors[show_key], frame, senders, encoded[show_key], record,
-                                      weights.fusion_for(show_key, fusion_cfg), cfg.cache_score_threshold))
+        if show is not None and shown.get(record.kind, 0) < cfg.showcase_per_kind:
+            showcases.append(show)
             shown[record.kind] = shown.get(record.kind, 0) + 1
     if records and not any(r.n_senders for r in records):
         notes.append("No frame has a sender (single-agent data such as KITTI): every cooperative method ran on "
                      "the receiver alone, so the columns differ only by their weights.")
     return ExperimentRun(records, variants, showcases, weights.grid, time.perf_counter() - start, notes)
+
+
+def frame_result(weights: WeightSet, frame: CoopFrame, variants: Sequence[Variant], fusion_cfg: FusionConfig,
+                 cfg: EvalConfig, lidar: str, perturbation: Perturbation | None, defence: DefenceConfig | None,
+                 drawn: dict[str, int]) -> tuple[FrameRecord, Showcase | None]:
+    """:func:`process_frame`'s record, and the frame's showcase while ``drawn`` (per kind, updated) has
+    fewer than ``cfg.showcase_per_kind`` of its kind."""
+    record, encoded, senders = process_frame(weights, frame, variants, fusion_cfg, cfg, lidar, perturbation, defence)
+    if not senders or drawn.get(record.kind, 0) >= cfg.showcase_per_kind:
+        return record, None
+    drawn[record.kind] = drawn.get(record.kind, 0) + 1
+    key = weights.key("fcooper")
+    return record, showcase(weights.detectors[key], frame, senders, encoded[key], record,
+                            weights.fusion_for(key, fusion_cfg), cfg.cache_score_threshold)
 
 
 def process_frame(weights: WeightSet, frame: CoopFrame, variants: Sequence[Variant], fusion_cfg: FusionConfig,

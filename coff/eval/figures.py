@@ -5,8 +5,9 @@
 """
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -30,39 +31,48 @@ def _nan(value) -> float:
     return float("nan") if value is None else float(value)
 
 
-def make_figures(run: ExperimentRun, summary: dict, cfg: EvalConfig, out: Path) -> dict[str, Path]:
-    """Every PNG of the report into ``out``; returns name -> path."""
+def make_figures(run: ExperimentRun, summary: dict, cfg: EvalConfig, out: Path,
+                 draw: Callable[[Sequence[Callable[[], Path]]], list[Path]] | None = None) -> dict[str, Path]:
+    """Every PNG of the report into ``out``; returns name -> path.
+
+    The data of each figure is gathered here; the drawing is a job (one plot call with its data) that
+    ``draw`` runs: here, in turn, by default, or on the workers of ``coff eval --workers``."""
     out = Path(out)
     main = list(summary["methods"])
-    figs = {**_cdf_figures(run.records, main, cfg, out), **_curve_figures(run.records, summary, main, cfg, out),
+    jobs = {**_cdf_figures(run.records, main, cfg, out), **_curve_figures(run.records, summary, main, cfg, out),
             **_study_figures(run.records, summary, out)}
-    figs["bandwidth"] = _bandwidth_figure(summary["bandwidth"], out)
-    figs.update(_showcase_figures(run, main, cfg, out))
-    return figs
+    jobs["bandwidth"] = _bandwidth_figure(summary["bandwidth"], out)
+    jobs.update(_showcase_figures(run, main, cfg, out))
+    paths = (draw or _draw_here)(list(jobs.values()))
+    return dict(zip(jobs, paths))
 
 
-def _cdf_figures(records, main: Sequence[str], cfg: EvalConfig, out: Path) -> dict[str, Path]:
+def _draw_here(jobs: Sequence[Callable[[], Path]]) -> list[Path]:
+    return [job() for job in jobs]
+
+
+def _cdf_figures(records, main: Sequence[str], cfg: EvalConfig, out: Path) -> dict[str, partial]:
     """Per-frame improvement and gain over ego (paper Fig. "CDF vs precision improvement"), detection range."""
     compare = [m for m in main if m not in ("ego", "late")]
     imp = {m: per_frame_improvement(records, m, cfg) for m in compare}
     gain = {m: per_frame_gain_points(records, m, cfg) for m in compare}
-    figs = {"cdf_improvement": plots.plot_cdfs(
+    figs = {"cdf_improvement": partial(plots.plot_cdfs,
         {f"{b} (< {cfg.near_far_m:g} m)" if b == "near" else f"{b} (>= {cfg.near_far_m:g} m)":
          {m: imp[m][b] for m in compare} for b in BINS},
         "per-frame recall improvement over ego (%)", out / "cdf_improvement.png",
         "Per-frame improvement over single-vehicle detection (frames where ego detects >= 1 car)")}
-    figs["cdf_gain_points"] = plots.plot_cdfs(
+    figs["cdf_gain_points"] = partial(plots.plot_cdfs,
         {b: {m: gain[m][b] for m in compare} for b in BINS},
         "per-frame recall gain over ego (percentage points)", out / "cdf_gain_points.png",
         "Per-frame recall gain over single-vehicle detection (every frame with GT in the bin)")
     # Detection range (paper Fig. "CDF vs range of detected objects").
     ranges = {m: detected_ranges(records, m, cfg) for m in main}
-    figs["cdf_range"] = plots.plot_cdfs({"range of detected cars": ranges}, "distance from the receiver (m)",
+    figs["cdf_range"] = partial(plots.plot_cdfs, {"range of detected cars": ranges}, "distance from the receiver (m)",
                                         out / "cdf_range.png", "Detection range (IoU 0.5, confidence 0.5)")
     return figs
 
 
-def _curve_figures(records, summary: dict, main: Sequence[str], cfg: EvalConfig, out: Path) -> dict[str, Path]:
+def _curve_figures(records, summary: dict, main: Sequence[str], cfg: EvalConfig, out: Path) -> dict[str, partial]:
     """PR curves with the 0.3 / 0.5 operating points, recall by distance, recall at both thresholds."""
     curves, marks = {}, {}
     for m in main:
@@ -72,7 +82,7 @@ def _curve_figures(records, summary: dict, main: Sequence[str], cfg: EvalConfig,
             curves[m] = (np.asarray(precision), np.asarray(recall))
             marks[m] = [(b["all"]["recall"], b["all"]["precision"], t) for t, b in summary["thresholds"][m].items()
                         if b["all"]["recall"] is not None and b["all"]["precision"] is not None]
-    figs = {"pr_curves": plots.plot_pr_curves(curves, out / "pr_curves.png", marks,
+    figs = {"pr_curves": partial(plots.plot_pr_curves, curves, out / "pr_curves.png", marks,
                                               "Precision-recall, all frames (dots: confidence 0.3 / 0.5)")}
     series = {}
     for m in main:
@@ -80,7 +90,7 @@ def _curve_figures(records, summary: dict, main: Sequence[str], cfg: EvalConfig,
         if bd["recall"]:
             centres = (np.asarray(bd["edges"][:-1]) + np.asarray(bd["edges"][1:])) / 2
             series[m] = (centres, np.array([np.nan if r is None else r for r in bd["recall"]]))
-    figs["by_distance"] = plots.plot_curves(series, "distance from the receiver (m, bin centre)",
+    figs["by_distance"] = partial(plots.plot_curves, series, "distance from the receiver (m, bin centre)",
                                             "recall (IoU 0.5, conf. 0.5)", out / "by_distance.png",
                                             f"Recall by distance ({cfg.range_bin_m:g} m bins)")
     groups = {}
@@ -88,12 +98,12 @@ def _curve_figures(records, summary: dict, main: Sequence[str], cfg: EvalConfig,
         for t in summary["thresholds"][main[0]]:
             groups[f"{b} @ {t}"] = {m: _nan(summary["thresholds"][m][t][b]["recall"])
                                     for m in ("ego", "fcooper", "coff", TRAINED) if m in summary["thresholds"]}
-    figs["thresholds"] = plots.plot_bars(groups, "recall", out / "thresholds.png",
+    figs["thresholds"] = partial(plots.plot_bars, groups, "recall", out / "thresholds.png",
                                          "Recall at confidence 0.3 vs 0.5 (all frames, IoU 0.5)")
     return figs
 
 
-def _study_figures(records, summary: dict, out: Path) -> dict[str, Path]:
+def _study_figures(records, summary: dict, out: Path) -> dict[str, partial]:
     """Number of senders, sensitivity to Y, and the distribution of S under both readings."""
     figs = {}
     if summary["senders"]:
@@ -101,13 +111,13 @@ def _study_figures(records, summary: dict, out: Path) -> dict[str, Path]:
         s_series = {f"{m} {b}": (np.array([int(n) for n in ns]),
                                  np.array([_nan(summary["senders"][n][m][b]["recall"]) for n in ns]))
                     for m in ("ego", "fcooper", "coff") for b in BINS}
-        figs["senders"] = plots.plot_curves(s_series, "senders fused (nearest first)", "recall (IoU 0.5, conf. 0.5)",
+        figs["senders"] = partial(plots.plot_curves, s_series, "senders fused (nearest first)", "recall (IoU 0.5, conf. 0.5)",
                                             out / "senders.png", "1, 2, 3 senders (frames with at least that many)",
                                             integer_x=True)
     y = summary["sensitivity"].get("y") or {}
     if y:
         ys = np.array([float(k.split("=")[1]) for k in y])
-        figs["sensitivity_y"] = plots.plot_curves(
+        figs["sensitivity_y"] = partial(plots.plot_curves,
             {f"{metric} {b}": (ys, np.array([_nan(v[b][metric]) for v in y.values()]))
              for metric, b in (("ap", "all"), ("recall", "near"), ("recall", "far"), ("precision", "all"))},
             "enhancement Y", "value", out / "sensitivity_y.png", "CoFF sensitivity to Y")
@@ -118,32 +128,32 @@ def _study_figures(records, summary: dict, out: Path) -> dict[str, Path]:
             values = [v for r in records for info in r.infos.get(block["variant"], []) for v in np.ravel(info.get("s", []))]
             s_hist[f"S, s_mode={mode}"] = np.asarray(values, dtype=float)
         t = next(iter(sd.values()))
-        figs["s_distribution"] = plots.plot_histograms(s_hist, "S", out / "s_distribution.png",
+        figs["s_distribution"] = partial(plots.plot_histograms, s_hist, "S", out / "s_distribution.png",
                                                        "Distribution of S on this data (per sender; per channel for per_channel)",
                                                        {"t1": t["t1"], "t2": t["t2"]}, log_x=True)
     return figs
 
 
-def _bandwidth_figure(bw: dict, out: Path) -> Path:
+def _bandwidth_figure(bw: dict, out: Path) -> partial:
     groups = {m: {"bytes/frame": max(v, 1.0)} for m, v in bw["per_method"].items() if m != "ego"}
     groups.update({f"map {k}": {"bytes/frame": max(v, 1.0)} for k, v in bw["encodings"].items()})
-    return plots.plot_bars(groups, "bytes per frame (all senders)", out / "bandwidth.png", "Payload per frame",
+    return partial(plots.plot_bars, groups, "bytes per frame (all senders)", out / "bandwidth.png", "Payload per frame",
                            log_y=True, hline=(bandwidth.LINK_BUDGET_BYTES, "27 Mbit/s at 10 Hz"))
 
 
-def _showcase_figures(run: ExperimentRun, main: Sequence[str], cfg: EvalConfig, out: Path) -> dict[str, Path]:
+def _showcase_figures(run: ExperimentRun, main: Sequence[str], cfg: EvalConfig, out: Path) -> dict[str, partial]:
     """BEV pictures and heatmaps of the showcase frames: receiver, sender, F-Cooper, CoFF, then the others."""
     figs = {}
     for show in run.showcases:
         tag = f"{show.kind}_{show.frame.scenario}_{show.frame.timestamp}"
         panels = _showcase_panels(show, [m for m in main if m != "ego"], cfg.score_threshold)
         title = f"{show.frame.scenario} / {show.frame.timestamp}: green = ground truth, red = predictions"
-        figs[f"bev_{show.kind}"] = plots.plot_bev_panels(
+        figs[f"bev_{show.kind}"] = partial(plots.plot_bev_panels,
             [panels[k] for k in FIRST_PANELS if k in panels], run.grid, out / f"bev_{tag}.png", title)
         others = [p for k, p in panels.items() if k not in FIRST_PANELS]
         if others:
-            figs[f"bev_{show.kind}_others"] = plots.plot_bev_panels(others, run.grid, out / f"bev_{tag}_others.png", title)
-        figs[f"heatmap_{show.kind}"] = plots.plot_heatmaps(show.heatmaps, run.grid, out / f"heatmap_{tag}.png",
+            figs[f"bev_{show.kind}_others"] = partial(plots.plot_bev_panels, others, run.grid, out / f"bev_{tag}_others.png", title)
+        figs[f"heatmap_{show.kind}"] = partial(plots.plot_heatmaps, show.heatmaps, run.grid, out / f"heatmap_{tag}.png",
                                                            show.overlap, f"{show.frame.scenario} / {show.frame.timestamp}: "
                                                            "max over the channels")
     return figs

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -463,12 +463,13 @@ def write_report(summary: dict, figs: dict[str, Path], out: Path) -> Path:
     return path
 
 
-def write_outputs(run: ExperimentRun, summary: dict, cfg: EvalConfig, out: Path) -> dict[str, Path]:
-    """metrics.json, the figures and report.md into ``out``."""
+def write_outputs(run: ExperimentRun, summary: dict, cfg: EvalConfig, out: Path,
+                  draw: Callable[[Sequence[Callable[[], Path]]], list[Path]] | None = None) -> dict[str, Path]:
+    """metrics.json, the figures and report.md into ``out``; ``draw`` runs the figure jobs (default: here, in turn)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"metrics": write_metrics(summary, out / "metrics.json")}
-    figs = make_figures(run, summary, cfg, out / "figures")
+    figs = make_figures(run, summary, cfg, out / "figures", draw)
     paths["report"] = write_report(summary, figs, out)
     paths.update(figs)
     return paths
