@@ -221,7 +221,7 @@ class CooperativeInference:
         """Load ``coff.model.detector.load_detector(weights)`` and wrap it.
 
         Without ``cfg``, the alignment is the one the weights were trained with (their config's
-        ``fusion.align``) and every other constant the paper's.  ``backend``: the inference backend of
+        ``fusion.align``) and every other constant :class:`FusionConfig`'s default (the calibrated ones).  ``backend``: the inference backend of
         the dense parts (:func:`coff.model.runtime.accelerate`; default: the process default, eager torch).
         """
         device = resolve_device(device)
