@@ -4,12 +4,15 @@ Makes (once) a KITTI-format test set per world: HDL-64E at KITTI's 1.73 m, recei
 multilane + intersection streets, labels in the camera image (``coff simulate --format kitti``).
 Then runs ``coff detect --method ego`` with each weights file and scores it with
 ``coff eval --predictions`` (BEV IoU 0.5; precision and recall at confidence 0.5, AP over all).
+A result is kept in ``--out`` under the name, the world and the weights file's sha256, so the same
+bytes are scored once and changed weights are scored again.
 
     .venv/bin/python bench/kitti_like.py --weights old=ego_v1.safetensors new=coff/weights/ego.safetensors
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 import sys
@@ -44,6 +47,11 @@ def score(data: Path, weights: str, out: Path) -> dict:
     return {**block, "frames": result["config"]["frames"]}
 
 
+def weights_tag(path: str) -> str:
+    """The first 12 hex digits of the weights file's sha256: a result is reused only for the same bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", nargs="+", required=True, metavar="NAME=PATH")
@@ -59,7 +67,7 @@ def main() -> None:
         data = make_set(args.out, world, args.scenes, args.frames, args.seed)
         for spec in args.weights:
             name, path = spec.split("=", 1)
-            m = score(data, path, args.out / f"{name}_{world}")
+            m = score(data, path, args.out / f"{name}_{world}_{weights_tag(path)}")
             rows.append(f"| {name} | {world} | {m['frames']} | {m['gt']} | {100 * m['ap']:.1f} | "
                         f"{100 * (m['precision'] or 0):.1f} | {100 * (m['recall'] or 0):.1f} | "
                         f"{m['fp'] / m['frames']:.2f} |")
