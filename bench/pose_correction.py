@@ -12,8 +12,11 @@ transform.  Then for each Gaussian pose error (sigma of x, y and yaw, as ``coff 
 * ``fit from 0.6 m`` (the default ``PoseFit()``): a fit only for the senders the gate would drop, kept
   when the shared cars then agree to 0.3 m, rotation from 4 pairs.
 
+* ``fit from 0.3 m, residual 0.3 m`` / ``fit from 0 m, residual 0.3 m``: the default's rule, tried from a
+  smaller claimed offset (``PoseFit(min_offset_m=...)``).
+
 The pose error of a transform is the mean distance, over probe points spread over the receiver's grid
-(every 10 m in x in [5, 65], y in [-35, 35]), between where it and the true transform put them.
+(every 10 m in x in [-65, 65], y in [-35, 35]), between where it and the true transform put them.
 Printed per level and rule: the senders with evidence (>= 3 shared confident cars), refitted and dropped, the median error of the
 refitted ones before and after, the share of fits that made the error smaller, and the mean error over
 all senders that are fused (dropped ones left out).
@@ -41,8 +44,11 @@ RULES = {
     "gate only": None,
     "fit from 0.3 m": PoseFit(min_offset_m=0.3, max_residual_m=float("inf"), max_residual_share=0.7, rotate_pairs=3),
     "fit from 0.6 m": PoseFit(),
+    "fit from 0.3 m, residual 0.3 m": PoseFit(min_offset_m=0.3),
+    "fit from 0 m, residual 0.3 m": PoseFit(min_offset_m=0.0),
 }
-PROBES = np.array([[x, y, 0.0, 1.0] for x in range(5, 70, 10) for y in range(-35, 40, 10)], dtype=np.float64)
+# every 10 m over the receiver's 360-degree grid
+PROBES = np.array([[x, y, 0.0, 1.0] for x in range(-65, 70, 10) for y in range(-35, 40, 10)], dtype=np.float64)
 
 
 def pose_error_m(T_used: np.ndarray, T_true: np.ndarray) -> float:

@@ -383,10 +383,9 @@ AGREE_MAX_OFFSET_M = 0.6  # median distance of the shared cars above which the s
 class PoseFit:
     """When the agreement gate refits a sender's claimed pose on the shared cars (``sender_agreement``)."""
 
-    # the claimed offset above which a fit is tried. Box centres carry a view-dependent bias (a car
-    # seen from the other side is boxed toward its visible face), which a rigid fit cannot tell from a
-    # pose error: below the gate's own limit a fit moves honest senders more often than it helps
-    # (bench/pose_correction.py), so only senders the gate would otherwise drop are refitted
+    # the claimed offset above which a fit is tried. On honest senders (no pose error) a fit only ever
+    # moves them (0.6-0.7 m, bench/pose_correction.py), and trying it from a smaller offset corrects no
+    # more of the error of the fused senders, so only senders the gate would otherwise drop are refitted
     min_offset_m: float = AGREE_MAX_OFFSET_M
     max_residual_m: float = 0.3  # the fit is kept when the shared cars then agree to this (detection noise)
     max_residual_share: float = math.inf  # ... and to this share of the claimed offset (the first rule tried: 0.7)
