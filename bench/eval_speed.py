@@ -20,8 +20,8 @@ Three runs of the same command, the same .venv python, the same data and thread 
     (a) old      the code of ``--commit`` (default 95e043d, the last commit before the runtime), checked
                  out with ``git worktree add --detach`` into a temporary folder and run with
                  ``PYTHONPATH=<that folder> python -m coff.cli eval ...`` (removed at the end)
-    (b1) torch, one process  the working tree, ``--backend torch --workers 1`` (skip: ``--no-one-process``)
-    (b) torch    the working tree, ``--backend torch`` (this and the rows below: ``--workers auto``, the default)
+    (b) torch    the working tree, ``--backend torch`` (this and the rows below: one process, the default)
+    (bN) torch, --workers N  the same with ``--workers N`` (``--workers-row N``, default 2; 0 skips it)
     (c) auto     the working tree, ``--backend auto`` (each part on the runtime it times faster here)
     (d) auto bf16  the working tree, ``--backend auto --precision bf16`` (where the CPU has bfloat16)
     (e) auto int8  the working tree, ``--backend auto --precision int8`` (the extractor and the RPN + head
@@ -154,8 +154,9 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2, help="OMP_NUM_THREADS of every run (torch and runtimes)")
     parser.add_argument("--repeats", type=int, default=1, help="timed runs of each, interleaved")
     parser.add_argument("--no-warmup", action="store_true", help="skip the untimed warm-up run of each")
-    parser.add_argument("--no-one-process", action="store_true",
-                        help="skip (b1), the working tree with --workers 1 (the others run the default, auto)")
+    parser.add_argument("--workers-row", type=int, default=2, metavar="N",
+                        help="add (bN), the working tree's torch with --workers N (0: skip; the others run the "
+                             "default, one process)")
     args = parser.parse_args()
     commit = _git("rev-parse", "--verify", f"{args.commit}^{{commit}}")
     head = _git("rev-parse", "--short", "HEAD") + (" + uncommitted changes" if _git("status", "--porcelain",
@@ -173,9 +174,9 @@ def main() -> int:
             runs = [{"label": "(a) old", "code": commit[:10], "tree": tree, "backend": None},
                     {"label": "(b) torch", "code": head, "tree": ROOT, "backend": "torch"},
                     {"label": "(c) auto", "code": head, "tree": ROOT, "backend": "auto"}]
-            if not args.no_one_process:  # the working tree in one process: what --workers adds
-                runs[1:1] = [{"label": "(b1) torch, one process", "code": head, "tree": ROOT, "backend": "torch",
-                              "workers": "1"}]
+            if args.workers_row:  # what --workers adds
+                runs[2:2] = [{"label": f"(b{args.workers_row}) torch, --workers {args.workers_row}", "code": head,
+                              "tree": ROOT, "backend": "torch", "workers": str(args.workers_row)}]
             from coff.eval.parallel import MIN_FRAMES_PER_WORKER
             from coff.model.export import warm_up_calls
             from coff.model.runtime import bf16_supported
@@ -187,8 +188,8 @@ def main() -> int:
                 run["out"], run["walls"] = tmp / f"run{k}", []
                 run["out"].mkdir()
                 if not args.no_warmup:
-                    # As many workers as the timed run (each times and caches its own runtime choice at one
-                    # thread), and in int8 the frames whose inputs calibrate each worker's graphs, then cached.
+                    # As many workers as an auto timed run would have (each times and caches its own runtime
+                    # choice), and in int8 the frames whose inputs calibrate the graphs, then cached.
                     precision = (run["backend"] or "").partition(" ")[2] or "fp32"
                     frames = max(warm_up_calls(precision), MIN_FRAMES_PER_WORKER) * args.threads
                     run_eval(args, run, run["out"] / "warmup", frames)

@@ -11,10 +11,10 @@
 # provmax (coff.fusion.provenance) starts from the shipped fcooper weights (its learned part from zero), so
 # its A/B is INIT=shipped METHODS="fcooper provmax" PRECISION=bf16 SUFFIX=_ab (docs/training.md, "provmax").
 # PRECISION (fp32 | bf16) overrides train.precision; SENDER_ONLY_WEIGHT sets train.sender_only_weight (the loss
-# weight of the cars only a sender sees).
+# weight of the cars only a sender sees); VAL_EVERY sets train.val_every (validations of a long stage).
 # Resumable: rerun with the same arguments to continue.
 # usage: [METHODS="fcooper coff"] [POINT_AXES=polar] [ALIGN=points] [INIT=shipped] [SUFFIX=_polar] [PRECISION=bf16]
-#        [SENDER_ONLY_WEIGHT=3] [CONFIG=coff/configs/retrain_360_block1.yaml]
+#        [SENDER_ONLY_WEIGHT=3] [VAL_EVERY=150] [CONFIG=coff/configs/retrain_360_block1.yaml]
 #        scripts/train_360.sh DATA RUNS_DIR STEPS
 set -euo pipefail
 DATA=${1:?DATA}; RUNS=${2:?RUNS_DIR}; STEPS=${3:?STEPS}
@@ -35,6 +35,9 @@ for method in ${METHODS:-fcooper coff}; do
     sed "s/^  point_axes: .*/  point_axes: $POINT_AXES/" "$config" > "$used"
   else
     cp "$config" "$used"
+  fi
+  if [ -n "${VAL_EVERY:-}" ]; then
+    sed -i "s/^  val_every: .*/  val_every: $VAL_EVERY/" "$used"
   fi
   if [ -n "${SENDER_ONLY_WEIGHT:-}" ]; then
     sed -i "s/^  min_points: .*/&\n  sender_only_weight: $SENDER_ONLY_WEIGHT/" "$used"

@@ -123,9 +123,9 @@ def _workers(text: str) -> str | int:
 
 
 def _add_workers(p) -> None:
-    p.add_argument("--workers", type=_workers, default="auto",
-                   help="processes that share the frames, one thread each by default (auto: one per CPU on a CPU "
-                        "with >= 8 frames each, one on CUDA; docs/usage.md)")
+    p.add_argument("--workers", type=_workers, default=1,
+                   help="processes that share the frames, each with OMP_NUM_THREADS / N threads (default 1; auto: "
+                        "one per CPU with >= 8 frames each, one on CUDA; docs/usage.md)")
 
 
 def _pair(text: str) -> tuple[float, float]:

@@ -1,17 +1,18 @@
-"""Frames across worker processes, for ``coff eval --workers N`` on a CPU.
+"""Frames across worker processes, for ``coff eval --workers N``.
 
-Why processes: on a few cores, one process per core with one thread each infers more frames per
-second than one process with every thread (the dense parts scale poorly past one thread at these map
-sizes, and the per-frame Python work runs beside the other worker's convolutions); see
-docs/benchmarks.md, "`coff eval` wall time (360°)".
+Why processes: on a CPU with more cores than torch's intra-op threads use well, N processes of a
+few threads can infer more frames per second than one of many threads (not measured here: the
+project's machine has 2 cores).  On that machine
+they do not (two one-thread workers take the wall time of one two-thread process: docs/benchmarks.md,
+"`coff eval` wall time (360°)"), so the default is one process.
 
 How the frames are shared: frame ``i`` (in the order the split is read) goes to worker ``i % N``,
 each worker its own single-process pool, so every worker sees the same frames in the same order on
 every run.  That keeps the results independent of timing, the int8 calibration of each worker (its
 first inputs) the same from run to run, and so its cached graphs reused.  The main process reads and
 perturbs the frames (the channel's per-frame seeds make that order-free anyway), collects the records
-in frame order and writes the report, whose figures the workers draw.  Each worker loads the protocol's weights itself, with the
-backend and precision of the command.
+in frame order and writes the report, whose figures the workers draw.  Each worker loads the
+protocol's weights itself, with the backend and precision of the command.
 """
 from __future__ import annotations
 
