@@ -12,11 +12,12 @@ bytes are scored once and changed weights are scored again.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+from coff.model.weights import sha256_of
 
 COFF = [sys.executable, "-m", "coff.cli"]
 
@@ -49,7 +50,7 @@ def score(data: Path, weights: str, out: Path) -> dict:
 
 def weights_tag(path: str) -> str:
     """The first 12 hex digits of the weights file's sha256: a result is reused only for the same bytes."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+    return sha256_of(path)[:12]
 
 
 def main() -> None:

@@ -83,13 +83,15 @@ def evaluate_split(data: Path, split: str = "test", weights: str = "fcooper", ou
     defence = DefenceConfig() if defence is None else defence
     frames, n = received_frames(dataset, perturbation, skip_first, max_frames)
     workers = resolve_workers(workers, device, n)
-    loader = WeightLoader(protocol, weights, trained_weights, weights_dir, device, align)
-    setup = WorkerSetup(loader, fusion_cfg, cfg, perturbation, defence, default_backend(), default_precision(),
-                        max(1, torch.get_num_threads() // workers))
     context = {"data": str(data), "split": split, **weights_context, "device": device,
                "perturbation": perturbation.to_dict(), "defence": dataclasses.asdict(defence),
                "skip_first": skip_first, "attack_targets": perturbation.targets(), "workers": workers}
-    pool = FramePool(setup, workers, frame_result) if workers > 1 else None
+    pool = None
+    if workers > 1:
+        loader = WeightLoader(protocol, weights, trained_weights, weights_dir, device, align)
+        setup = WorkerSetup(loader, fusion_cfg, cfg, perturbation, defence, default_backend(), default_precision(),
+                            max(1, torch.get_num_threads() // workers))
+        pool = FramePool(setup, workers, frame_result)
     try:
         run = run_experiments(weight_set, frames, fusion_cfg, cfg, n_frames=n, progress=progress,
                               lidar_of=read_lidars(data, split, dataset.scenarios()), perturbation=perturbation,
