@@ -85,7 +85,8 @@ def main(argv=None) -> int:
                         fused, _ = fuse_maps(got.maps[0], received, got.transforms, detector.cfg.grid, method,
                                              fusion[weights])
                         dets = detector.decode(detector.head(fused[None]), score_threshold=eval_cfg.cache_score_threshold,
-                                               nms_iou=fusion[weights].nms_iou, max_boxes=fusion[weights].max_boxes)[0]
+                                               nms_iou=fusion[weights].nms_iou, max_boxes=fusion[weights].max_boxes,
+                                               pre_nms=fusion[weights].pre_nms)[0]
                         evals[(method, weights, setting)].append(FrameEval.from_detections(dets, gt))
     print(f"{n} frames of {args.data}/{args.split}; AP@0.5 (BEV, %) over all scores with its 95 % bootstrap "
           f"interval; Δ = AP − AP(METHOD on its shipped weights, {full}), paired bootstrap; target ≤ "

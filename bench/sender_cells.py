@@ -70,7 +70,7 @@ def heading_bins(T: np.ndarray) -> list[str]:
 
 
 def decode(detector, maps, score=0.05):
-    return detector.decode(detector.head(maps), score_threshold=score, nms_iou=0.15, max_boxes=100)
+    return detector.decode(detector.head(maps), score_threshold=score, nms_iou=0.15)
 
 
 @torch.no_grad()

@@ -38,7 +38,7 @@ def _detect(detector, own, maps, transforms, cfg, threshold):
     with torch.no_grad():
         fused, _ = fuse_maps(own, maps, transforms, detector.cfg.grid, "coff", cfg)
         return detector.decode(detector.head(fused[None]), score_threshold=threshold,
-                               nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes)[0]
+                               nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes, pre_nms=cfg.pre_nms)[0]
 
 
 def _agreement(ref, got, top: int = 20) -> tuple[float, float]:

@@ -156,7 +156,7 @@ def detect_cached(detector, frame: CachedFrame, method: str, fusion_cfg: FusionC
         fused, infos = fuse_maps(maps[0], list(maps[1:]), frame.transforms, detector.cfg.grid, method, fusion_cfg)
         out = detector.head(fused[None])  # (1, C, H, W) -> head maps
         dets = detector.decode(out, score_threshold=score_threshold, nms_iou=fusion_cfg.nms_iou,
-                               max_boxes=fusion_cfg.max_boxes)[0]
+                               max_boxes=fusion_cfg.max_boxes, pre_nms=fusion_cfg.pre_nms)[0]
     return dets, infos
 
 

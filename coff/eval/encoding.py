@@ -153,7 +153,7 @@ def decode(detector, fused: torch.Tensor, fusion_cfg: FusionConfig, score_thresh
         for start in range(0, len(fused), HEAD_BATCH):
             head = detector.head(fused[start:start + HEAD_BATCH])  # (b, C, H, W) -> head maps
             out += detector.decode(head, score_threshold=score_threshold, nms_iou=fusion_cfg.nms_iou,
-                                   max_boxes=fusion_cfg.max_boxes)
+                                   max_boxes=fusion_cfg.max_boxes, pre_nms=fusion_cfg.pre_nms)
     return out
 
 
@@ -215,7 +215,7 @@ def run_variants(detector, encoded: EncodedFrame, frame: CoopFrame, senders: Seq
         else:
             out[variant.name] = (box_level(detector, encoded, frame, senders, variant, score_threshold), [])
     if pending:
-        fusion_cfg = pending[0][0].fusion  # decode constants (nms_iou, max_boxes) are shared by all variants
+        fusion_cfg = pending[0][0].fusion  # decode constants (nms_iou, max_boxes, pre_nms) are shared by all variants
         dets = decode(detector, torch.stack([f for _, f, _ in pending]), fusion_cfg, score_threshold)
         for (variant, _, infos), d in zip(pending, dets):
             out[variant.name] = (d, list(infos))

@@ -8,6 +8,7 @@ from pathlib import Path
 import yaml
 
 from coff.data.errors import DataError, build_dataclass
+from coff.model.head import MAX_BOXES, PRE_NMS
 
 S_MODES = ("relative", "mean_l2", "per_channel")
 X_SCOPES = ("sender", "cell")
@@ -48,7 +49,8 @@ class FusionConfig:
     max_senders: int = 3  # senders kept per frame, nearest first
     comm_range_m: float | None = None  # drop senders farther than this from the receiver (None: keep)
     nms_iou: float = 0.15  # rotated-NMS IoU for decoding and for late fusion
-    max_boxes: int = 100  # boxes kept per frame after NMS
+    max_boxes: int = MAX_BOXES  # boxes kept per frame after NMS (coff.model.head: why 500)
+    pre_nms: int = PRE_NMS  # top-scoring anchors that enter NMS
 
     def __post_init__(self):
         if self.s_mode not in S_MODES:
@@ -71,6 +73,8 @@ class FusionConfig:
             raise ValueError(f"FusionConfig.comm_range_m must be > 0 or null, got {self.comm_range_m}")
         if self.max_boxes < 1:
             raise ValueError(f"FusionConfig.max_boxes must be >= 1, got {self.max_boxes}")
+        if self.pre_nms < self.max_boxes:
+            raise ValueError(f"FusionConfig.pre_nms must be >= max_boxes ({self.max_boxes}), got {self.pre_nms}")
         if self.align not in ALIGNMENTS:
             raise ValueError(f"FusionConfig.align must be one of {ALIGNMENTS}, got {self.align!r}")
         if self.resample not in RESAMPLING:

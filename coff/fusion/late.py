@@ -9,11 +9,12 @@ from coff.data.types import Detections
 from coff.geometry.boxes import transform_boxes
 from coff.geometry.grid import BEVGrid
 from coff.geometry.nms import rotated_nms
+from coff.model.head import MAX_BOXES
 
 
 def late_fusion(receiver_dets: Detections, sender_dets: Sequence[Detections],
                 T_sender_to_receiver: Sequence[np.ndarray], grid: BEVGrid,
-                nms_iou: float = 0.15, max_boxes: int | None = 100) -> Detections:
+                nms_iou: float = 0.15, max_boxes: int | None = MAX_BOXES) -> Detections:
     """Move senders' boxes into the receiver frame, pool with the receiver's, rotated NMS, crop.
 
     Boxes whose centre falls outside the receiver's grid range are dropped (the receiver's

@@ -178,7 +178,7 @@ def fuse_frame(detector, frame: CoopFrame, method: str, cfg: FusionConfig) -> Te
 
 def _decode(detector, maps: Tensor, cfg: FusionConfig, score_threshold: float) -> list[Detections]:
     return detector.decode(detector.head(maps), score_threshold=score_threshold,
-                           nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes)
+                           nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes, pre_nms=cfg.pre_nms)
 
 
 @torch.no_grad()

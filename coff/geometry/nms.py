@@ -18,7 +18,8 @@ from coff.geometry.boxes import check_boxes
 from coff.geometry.iou import (_half_extents_numpy, _half_extents_torch, _has_area_torch, bev_iou_paired,
                                bev_iou_paired_torch)
 
-BLOCK = 256  # per block, one IoU call inside it and one against the rest: fewer, larger calls (bench/receiver.py)
+BLOCK = 1024  # per block, one IoU call inside it and one against the rest: fewer, larger calls (a 360° parking
+# lot sends ~2,500 candidates: 256 took 56 ms there, 1024 31 ms, 2048 58 ms on one thread)
 # (first indices, second indices) of ranked boxes -> bool "the pair overlaps above the threshold"
 OverlapFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 # (rows, cols) ranked positions -> (len(rows), len(cols)) bool "the footprints' bounding boxes touch"

@@ -21,7 +21,7 @@ from coff.model.backbone import BEVBackbone, ExtractorBlock1, MultiScaleBlocks, 
 from coff.model.codec import ChannelCodec
 from coff.model.config import ModelConfig
 from coff.model.encoder import PillarEncoder
-from coff.model.head import AnchorHead, HeadOutput
+from coff.model.head import MAX_BOXES, PRE_NMS, AnchorHead, HeadOutput
 from coff.model.provenance import ProvenanceAdapter
 from coff.model.voxelize import PillarVoxelizer
 from coff.model.weights import load_tensors, read_tensors
@@ -103,7 +103,7 @@ class CooperativeDetector(nn.Module):
                                            for g in gt_boxes], gt_weights)
 
     def decode(self, out: HeadOutput, score_threshold: float = 0.1, nms_iou: float = 0.15,
-               max_boxes: int = 100, pre_nms: int = 1000) -> list[Detections]:
+               max_boxes: int = MAX_BOXES, pre_nms: int = PRE_NMS) -> list[Detections]:
         """Head maps -> per-sample Detections in the sensor frame (centres inside the grid)."""
         return self.anchor_head.decode(out, score_threshold, nms_iou, max_boxes, pre_nms)
 

@@ -21,6 +21,11 @@ from coff.model.losses import sigmoid_focal_loss, sin_difference, smooth_l1
 
 BOX_CODE = 7
 DIR_BINS = 2
+# Decoding keeps the top PRE_NMS anchors above the score threshold and at most MAX_BOXES boxes after NMS
+# (OpenPCDet's test defaults, 4096 / 500).  The 360-degree grid holds up to ~250 counted cars in a parking
+# lot and ~2,500 anchors above 0.1: the front grid's 1000 / 100 cut every frame's list, and AP with it.
+PRE_NMS = 4096
+MAX_BOXES = 500
 
 
 @dataclass
@@ -102,7 +107,7 @@ class AnchorHead(nn.Module):
 
     @torch.no_grad()
     def decode(self, out: HeadOutput, score_threshold: float = 0.1, nms_iou: float = 0.15,
-               max_boxes: int = 100, pre_nms: int = 1000) -> list[Detections]:
+               max_boxes: int = MAX_BOXES, pre_nms: int = PRE_NMS) -> list[Detections]:
         """Scores > threshold, top ``pre_nms``, centre inside the grid, rotated NMS, ``max_boxes``."""
         grid = self.cfg.grid
         cls, reg, direction = out.flat()

@@ -424,7 +424,7 @@ def validate(detector: CooperativeDetector, frames: Sequence[CoopFrame], fusion:
         out = detector.head(fused_map(detector, frame, fusion, fusion_cfg)[None])
         losses.append(float(detector.loss(out, [torch.from_numpy(gt)])["total"]))
         det = detector.decode(out, score_threshold=0.1, nms_iou=fusion_cfg.nms_iou,
-                              max_boxes=fusion_cfg.max_boxes)[0]
+                              max_boxes=fusion_cfg.max_boxes, pre_nms=fusion_cfg.pre_nms)[0]
         scored.append(FrameEval.from_detections(det, gt))
     detector.train(was_training)
     summary = evaluate(scored, iou_threshold=iou, score_threshold=score_threshold)["all"] if scored else {}

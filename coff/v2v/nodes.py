@@ -365,7 +365,7 @@ def _fuse_detect(cfg: ReceiverConfig, detector, own_map: torch.Tensor, accepted:
     seconds["rpn_head"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     detections = detector.decode(out, score_threshold=cfg.score_threshold, nms_iou=cfg.fusion_cfg.nms_iou,
-                                 max_boxes=cfg.fusion_cfg.max_boxes)[0]
+                                 max_boxes=cfg.fusion_cfg.max_boxes, pre_nms=cfg.fusion_cfg.pre_nms)[0]
     seconds["nms"] = time.perf_counter() - t0
     return FusedFrame(detections, method, accepted, list(masks.cpu().numpy()), T_s2r, seconds, implausible)
 

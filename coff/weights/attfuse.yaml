@@ -48,7 +48,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 300
+  steps: 1200
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -59,7 +59,7 @@ train:
   min_points: 1
   sender_only_weight: 1.0
   max_senders: null
-  val_every: 75
+  val_every: 150
   val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
@@ -75,8 +75,8 @@ train:
   freeze: []
   codec_pca_frames: 16
   precision: bf16
-  init: attfuse (coff/weights/attfuse at commit 598c2bf, 3,800 steps)
-  total_steps: 4100
+  init: attfuse
+  total_steps: 5300
 fusion:
   s_mode: relative
   t1: 0.15
@@ -94,4 +94,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: attfuse
-weights_sha256: b49d4cebade91afa8b18e63f14450c1eb439d4cd6220522e9760e5c2bdd06593
+weights_sha256: b2b238cd37fae3198e61e71ed04c04be4d991071e9134f6ce69b52b77f2cc28a

@@ -48,7 +48,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 300
+  steps: 1200
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -59,7 +59,7 @@ train:
   min_points: 1
   sender_only_weight: 1.0
   max_senders: null
-  val_every: 75
+  val_every: 150
   val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
@@ -75,8 +75,8 @@ train:
   freeze: []
   codec_pca_frames: 16
   precision: bf16
-  init: coff (coff/weights/coff at commit 598c2bf, 3,800 steps)
-  total_steps: 4100
+  init: coff
+  total_steps: 5300
 fusion:
   s_mode: relative
   t1: 0.15
@@ -94,4 +94,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff
-weights_sha256: 5e0842cb077a95127282eb14984f24695860ac8e95d2f9c9fca0e6cb62a43a44
+weights_sha256: c26b4f9da5b1a94d033b42541a176b01e6da5e7850607e037397f1b878404393

@@ -48,7 +48,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 300
+  steps: 1200
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -59,7 +59,7 @@ train:
   min_points: 1
   sender_only_weight: 1.0
   max_senders: null
-  val_every: 75
+  val_every: 150
   val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
@@ -75,8 +75,8 @@ train:
   freeze: []
   codec_pca_frames: 16
   precision: bf16
-  init: coff_noenh (coff/weights/coff_noenh at commit 598c2bf, 3,800 steps)
-  total_steps: 4100
+  init: coff_noenh
+  total_steps: 5300
 fusion:
   s_mode: relative
   t1: 0.15
@@ -94,4 +94,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: coff_noenh
-weights_sha256: 564daff07cac3027380e30eaa9da45523470bc31a8013b754fd76946e9a1a82c
+weights_sha256: a8ade2f84ba9e608567d9a96af11bfc3ee679007e70e894dfee7cfbb078b530a

@@ -47,7 +47,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 300
+  steps: 1200
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -58,7 +58,7 @@ train:
   min_points: 1
   sender_only_weight: 1.0
   max_senders: null
-  val_every: 75
+  val_every: 150
   val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
@@ -74,8 +74,8 @@ train:
   freeze: []
   codec_pca_frames: 16
   precision: bf16
-  init: early (coff/weights/early at commit 598c2bf, 3,800 steps)
-  total_steps: 4100
+  init: early
+  total_steps: 5300
 fusion:
   s_mode: relative
   t1: 0.15
@@ -93,4 +93,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: early
-weights_sha256: 939504e02628a3eaf8e76b9ccdabba81d83816e4c165a51a22a36ccedaaebb91
+weights_sha256: f42839d4c3c11c3d9e7f7af2be3f813017ad61908daf67567d81fe99e6045cdb

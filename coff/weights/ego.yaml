@@ -47,7 +47,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 300
+  steps: 1200
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -58,7 +58,7 @@ train:
   min_points: 1
   sender_only_weight: 1.0
   max_senders: null
-  val_every: 75
+  val_every: 150
   val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
@@ -74,8 +74,8 @@ train:
   freeze: []
   codec_pca_frames: 16
   precision: bf16
-  init: ego (coff/weights/ego at commit 598c2bf, 3,800 steps)
-  total_steps: 4100
+  init: ego
+  total_steps: 5300
 fusion:
   s_mode: relative
   t1: 0.15
@@ -93,4 +93,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: ego
-weights_sha256: 09ae9d7d5b56573ea91592ea7be0d2bcb714e118a5efbd671f21f15fa71f3f21
+weights_sha256: e6f94a49275af5324abb814cd17a7a975d3357e9020236e270b5bb2f7a72eafa

@@ -48,7 +48,7 @@ model:
 train:
   batch_size: 2
   epochs: 20
-  steps: 300
+  steps: 1200
   lr: 0.001
   weight_decay: 0.01
   schedule: onecycle
@@ -57,8 +57,9 @@ train:
   seed: 0
   augment: true
   min_points: 1
+  sender_only_weight: 1.0
   max_senders: null
-  val_every: 75
+  val_every: 150
   val_frames: 108
   ckpt_every: 50
   ckpt_minutes: 5.0
@@ -74,8 +75,8 @@ train:
   freeze: []
   codec_pca_frames: 16
   precision: bf16
-  init: fcooper (coff/weights/fcooper at commit 598c2bf, 3,800 steps)
-  total_steps: 4100
+  init: fcooper
+  total_steps: 5300
 fusion:
   s_mode: relative
   t1: 0.15
@@ -93,4 +94,4 @@ fusion:
   nms_iou: 0.15
   max_boxes: 100
 method: fcooper
-weights_sha256: 1d0ce3873ce123b5aca236134dfbcf5aa2332d8f6b8ef847f161839698464527
+weights_sha256: fce6dce62bf565f543f5a02d4f8b7de50a3dac149ff2400d911c95fcdc2398ff

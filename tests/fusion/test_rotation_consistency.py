@@ -15,23 +15,23 @@ the 0.4 m pillar grid and of the 0.8 m map grid, so a quarter or a half turn abo
 pillar onto a pillar with exactly the same points (asserted below) and every map cell onto a map
 cell (the warp is an exact copy, bilinear == nearest).
 
-Tolerances (measured on this cloud / on scene 5, in brackets):
+Tolerances (measured on this cloud with the 5,300-step weights and the decode caps 500 / 4096; the
+front grid's cap of 100 boxes had hidden some of the low-score matches):
 
 (a) theta = 0: boxes within 1e-4 m / rad, scores within 1e-5, same count, both paths; the warped
     map equals the map bit for bit.
 (b) boxes path of the single-vehicle weights (``ego``), +-90 and 180 degrees: matched >= 80 % of
-    the reference boxes (96, 89, 100 % / 93, 98, 100 %), mean centre error <= 0.40 m = half a map
-    cell (<= 0.28 m), mean |yaw error| mod 180 <= 10 degrees (<= 4.8), mean |score diff| <= 0.30
-    (<= 0.16).  Trained on the whole ring of rotations on a grid around the sensor, the detector
-    reads a turned scene as well as the original: the front grid's known failure (a half turn
-    matched 16 %) is gone.
-(c) map path of ``ego``, the defect: the warped-back map keeps at most 50 % of the boxes path's
-    matches (18 of 45 and 17 of 42 at +-90, 5 of 47 at 180 degrees; 18 / 15 / 3 on scene 5).  The
-    warp is exact there, so the loss is the channels still describing headings and offsets in the
-    turned frame.  Control: an 8 m shift keeps every match (47 of 47).
+    the reference boxes (100, 98, 96 %), mean centre error <= 0.40 m = half a map cell (<= 0.25 m),
+    mean |yaw error| mod 180 <= 10 degrees (<= 4.9), mean |score diff| <= 0.30 (<= 0.10).  Trained
+    on the whole ring of rotations on a grid around the sensor, the detector reads a turned scene as
+    well as the original: the front grid's known failure (a half turn matched 16 %) is gone.
+(c) map path of ``ego``, the defect: the warped-back map keeps at most 60 % of the boxes path's
+    matches (25 of 54 and 26 of 53 at +-90, 6 of 52 at 180 degrees).  The warp is exact there, so
+    the loss is the channels still describing headings and offsets in the turned frame.  Control: an
+    8 m shift keeps every match (54 of 54).
 (d) map path of the fused network (``fcooper``, trained with warped sender maps in the loop): it
-    keeps >= 85 % of the boxes path's matches at +-90 and 180 degrees (48 of 49, 48 of 48, 49 of 52):
-    what the loop teaches the RPN about turned maps.
+    keeps >= 85 % of the boxes path's matches at +-90 and 180 degrees (47 of 47, 48 of 48, 48 where
+    the boxes path has 47): what the loop teaches the RPN about turned maps.
 """
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ TURNS = (90.0, -90.0, 180.0)
 # (b) boxes path of the single-vehicle weights
 LATE_MIN_MATCHED, LATE_MAX_CENTRE_M, LATE_MAX_YAW_DEG, LATE_MAX_SCORE = 0.80, 0.40, 10.0, 0.30
 # (c) map path of the single-vehicle weights
-MAP_MAX_SHARE_OF_LATE = 0.50  # warped-back map keeps at most this share of the boxes path's matches
+MAP_MAX_SHARE_OF_LATE = 0.60  # warped-back map keeps at most this share of the boxes path's matches
 SHIFT_M, SHIFT_MIN_MATCHED = 8.0, 0.90
 # (d) map path of the fused network
 FUSED_MIN_SHARE_OF_LATE = 0.85

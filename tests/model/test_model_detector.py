@@ -111,6 +111,31 @@ def test_decode_keeps_boxes_inside_grid_and_sorted():
     assert np.all((dets.boxes[:, 1] >= g.y_range[0]) & (dets.boxes[:, 1] < g.y_range[1]))
 
 
+def test_decode_keeps_a_crowded_lot():
+    """A 360-degree parking lot holds ~250 counted cars: 300 separated confident anchors give 300 boxes
+    at the decode defaults (FusionConfig's), where the front grid's cap of 100 cut the list."""
+    from coff.fusion.config import FusionConfig
+    from coff.model.head import HeadOutput
+    cfg, _ = load_config(DEFAULT_CONFIG_PATH)
+    det = CooperativeDetector(ModelConfig(grid=cfg.grid, block1_layers=0, block2_layers=0)).eval()
+    A, (H, W) = cfg.num_anchors_per_cell, cfg.grid.map_shape
+    cls = torch.full((1, A, H, W), -10.0)
+    # anchor 0 lies along x: cells (0.8 m) 6.4 m apart along x, 3.2 m across
+    rows, cols = torch.meshgrid(torch.arange(2, H, 4), torch.arange(2, W, 8), indexing="ij")
+    rows, cols = rows.flatten()[:300], cols.flatten()[:300]
+    cls[0, 0, rows, cols] = torch.linspace(4.0, 1.0, 300)  # distinct scores, all above 0.5
+    out = HeadOutput(cls, torch.zeros(1, A * 7, H, W), torch.zeros(1, A * 2, H, W))
+    fusion = FusionConfig()
+    dets = det.decode(out, score_threshold=0.1, nms_iou=fusion.nms_iou, max_boxes=fusion.max_boxes,
+                      pre_nms=fusion.pre_nms)[0]
+    assert len(dets) == 300  # the anchors themselves (zero regression), none overlapping
+    anchors = det.anchor_head.anchors.view(A, H, W, 7)[0, rows, cols].double().numpy()
+    by_place = lambda b: b[np.lexsort((b[:, 1], b[:, 0]))]
+    np.testing.assert_allclose(by_place(dets.boxes)[:, :6], by_place(anchors)[:, :6], atol=1e-4)  # yaw: dir bins
+    assert np.all(np.diff(dets.scores) <= 0)
+    assert len(det.decode(out, score_threshold=0.1, max_boxes=100, pre_nms=1000)[0]) == 100
+
+
 def test_save_load_round_trip_and_model_id(tmp_path):
     from safetensors.torch import save_file
 

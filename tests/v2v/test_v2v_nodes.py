@@ -80,15 +80,18 @@ def _offline(world, stamp: str, senders: list[int], defence: bool = False, messa
         encoded = encode_frame(detector, frame, list(range(1, len(frame.agents))), cfg, message)
         fused, _ = fuse_maps(encoded.maps[0], list(encoded.received_maps()), encoded.transforms, detector.cfg.grid, "coff", cfg)
         dets = detector.decode(detector.head(fused[None]), score_threshold=SCORE_THRESHOLD, nms_iou=cfg.nms_iou,
-                               max_boxes=cfg.max_boxes)[0]
+                               max_boxes=cfg.max_boxes, pre_nms=cfg.pre_nms)[0]
     else:
         dets = detect_frame(detector, frame, "coff", cfg, score_threshold=SCORE_THRESHOLD)
     return filter_detections(dets, frame.agents[0].points, DefenceConfig())[0] if defence else dets
 
 
-def _sorted(boxes, scores):
-    order = np.lexsort((boxes[:, 1], boxes[:, 0], -np.round(scores, 5)))
-    return boxes[order], scores[order]
+def _paired(boxes, scores, ref_boxes):
+    """``boxes`` / ``scores`` reordered to pair each reference box with its nearest box, one to one.
+    (Sorting both by score would not do: hundreds of low-score boxes tie at JSON's 5 decimals.)"""
+    nearest = np.linalg.norm(ref_boxes[:, None, :3] - boxes[None, :, :3], axis=-1).argmin(axis=1)
+    assert len(set(nearest.tolist())) == len(ref_boxes), "two reference boxes share their nearest box"
+    return boxes[nearest], scores[nearest]
 
 
 def test_two_senders_lossless_match_offline(world):
@@ -115,8 +118,8 @@ def test_two_senders_lossless_match_offline(world):
         pred = json.loads((out / "predictions" / f"{s['frame']}.json").read_text())
         ref = _offline(world, s["frame"], senders)
         assert len(pred["scores"]) == len(ref) > 0
-        got_boxes, got_scores = _sorted(np.array(pred["boxes"]), np.array(pred["scores"]))
-        ref_boxes, ref_scores = _sorted(ref.boxes, ref.scores)
+        ref_boxes, ref_scores = ref.boxes, ref.scores
+        got_boxes, got_scores = _paired(np.array(pred["boxes"]), np.array(pred["scores"]), ref_boxes)
         np.testing.assert_allclose(got_scores, ref_scores, atol=2e-5)  # JSON keeps 5 decimals
         np.testing.assert_allclose(got_boxes, ref_boxes, atol=2e-4)  # and 4 for boxes
 
@@ -218,7 +221,8 @@ def test_fuse_detect_warps_once_drops_a_dense_sender_and_matches_offline(tmp_pat
         maps = [torch.from_numpy({11: honest, 12: dense}[s]) for s in kept]
         fused, _ = fuse_maps(own, maps, T, detector.cfg.grid, "coff", cfg.fusion_cfg)
         expected = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
-                                   nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes)[0]
+                                   nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes,
+                                   pre_nms=cfg.fusion_cfg.pre_nms)[0]
     assert len(expected) > 0
     np.testing.assert_array_equal(result.detections.boxes, expected.boxes)  # the same work, bit for bit
     np.testing.assert_array_equal(result.detections.scores, expected.scores)

@@ -105,7 +105,8 @@ def test_receiver_fuses_an_arrived_map_with_attfuse(tmp_path, one_thread):
         fused, _ = fuse_maps(own_map, [sender_map], [T], GRID, "attfuse", FusionConfig())
         fcooper, _ = fuse_maps(own_map, [sender_map], [T], GRID, "fcooper", FusionConfig())
         expected = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
-                                   nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes)[0]
+                                   nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes,
+                                   pre_nms=cfg.fusion_cfg.pre_nms)[0]
     assert not torch.equal(fused, fcooper)  # the sender changed the map, and not by a max
     prediction = json.loads((tmp_path / "predictions" / f"{STAMP}.json").read_text())
     assert prediction["fusion"] == "attfuse" and stats["boxes"] == len(expected) == len(prediction["scores"]) > 0
