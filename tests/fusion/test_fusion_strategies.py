@@ -173,6 +173,16 @@ def test_bad_inputs_raise():
         FCooperFusion().fuse(torch.zeros(2, H, W), [torch.zeros(2, H, W)], [])
 
 
+def test_decode_caps_are_checked_and_round_trip(tmp_path):
+    with pytest.raises(ValueError, match="pre_nms must be >= max_boxes"):
+        FusionConfig(max_boxes=500, pre_nms=400)
+    with pytest.raises(ValueError, match="max_boxes must be >= 1"):
+        FusionConfig(max_boxes=0)
+    cfg = FusionConfig(max_boxes=100, pre_nms=1000)  # the front grid's caps, as a config file can ask
+    cfg.to_yaml(tmp_path / "caps.yaml")
+    assert FusionConfig.from_yaml(tmp_path / "caps.yaml") == cfg
+
+
 def test_config_yaml_round_trip_and_unknown_key(tmp_path):
     cfg = FusionConfig.paper(s_mode="per_channel", y=1.5, max_senders=2, comm_range_m=70.0)
     path = tmp_path / "fusion.yaml"
