@@ -75,7 +75,7 @@ train:
   freeze: []
   codec_pca_frames: 16
   precision: bf16
-  init: attfuse
+  init: attfuse (coff/weights/attfuse at commit 39afcd3, 4,100 steps)
   total_steps: 5300
 fusion:
   s_mode: relative

@@ -74,7 +74,7 @@ train:
   freeze: []
   codec_pca_frames: 16
   precision: bf16
-  init: ego
+  init: ego (coff/weights/ego at commit 39afcd3, 4,100 steps)
   total_steps: 5300
 fusion:
   s_mode: relative
