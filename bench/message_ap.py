@@ -28,7 +28,7 @@ from coff.eval.received import selected_senders
 from coff.eval.records import EvalConfig
 from coff.eval.stats import bootstrap_ci, paired_difference
 from coff.fusion.config import FusionConfig
-from coff.fusion.pipeline import fuse_maps
+from coff.fusion.pipeline import decode_heads, fuse_maps
 from coff.model.detector import load_detector, trained_fusion
 from coff.v2v.share import MessageConfig
 
@@ -84,9 +84,8 @@ def main(argv=None) -> int:
                     for method in {m for m, w in runs if w == weights}:
                         fused, _ = fuse_maps(got.maps[0], received, got.transforms, detector.cfg.grid, method,
                                              fusion[weights])
-                        dets = detector.decode(detector.head(fused[None]), score_threshold=eval_cfg.cache_score_threshold,
-                                               nms_iou=fusion[weights].nms_iou, max_boxes=fusion[weights].max_boxes,
-                                               pre_nms=fusion[weights].pre_nms)[0]
+                        dets = decode_heads(detector, detector.head(fused[None]), fusion[weights],
+                                            eval_cfg.cache_score_threshold)[0]
                         evals[(method, weights, setting)].append(FrameEval.from_detections(dets, gt))
     print(f"{n} frames of {args.data}/{args.split}; AP@0.5 (BEV, %) over all scores with its 95 % bootstrap "
           f"interval; Δ = AP − AP(METHOD on its shipped weights, {full}), paired bootstrap; target ≤ "

@@ -28,7 +28,9 @@ from tqdm import tqdm
 
 from coff.data.datasets import open_dataset
 from coff.eval import metrics
+from coff.fusion.config import FusionConfig
 from coff.fusion.late import late_fusion
+from coff.fusion.pipeline import decode_heads
 from coff.fusion.warp import warp_batch
 from coff.geometry.boxes import transform_boxes
 from coff.geometry.iou import bev_iou
@@ -70,7 +72,7 @@ def heading_bins(T: np.ndarray) -> list[str]:
 
 
 def decode(detector, maps, score=0.05):
-    return detector.decode(detector.head(maps), score_threshold=score, nms_iou=0.15)
+    return decode_heads(detector, detector.head(maps), FusionConfig(), score)
 
 
 @torch.no_grad()

@@ -18,7 +18,7 @@ import torch
 
 from coff.data.opv2v import OPV2VDataset
 from coff.fusion.config import FusionConfig
-from coff.fusion.pipeline import fuse_maps
+from coff.fusion.pipeline import decode_heads, fuse_maps
 from coff.geometry.transforms import matrix_to_pose, pose_to_matrix, sender_to_receiver
 from coff.model.detector import load_detector
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec, feature_bound
@@ -37,8 +37,7 @@ def _encode(detector, points):
 def _detect(detector, own, maps, transforms, cfg, threshold):
     with torch.no_grad():
         fused, _ = fuse_maps(own, maps, transforms, detector.cfg.grid, "coff", cfg)
-        return detector.decode(detector.head(fused[None]), score_threshold=threshold,
-                               nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes, pre_nms=cfg.pre_nms)[0]
+        return decode_heads(detector, detector.head(fused[None]), cfg, threshold)[0]
 
 
 def _agreement(ref, got, top: int = 20) -> tuple[float, float]:

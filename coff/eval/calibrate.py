@@ -28,7 +28,7 @@ from coff.eval.received import selected_senders
 from coff.eval.records import EvalConfig, FrameRecord, evaluate_records, scenario_kind
 from coff.fusion.config import PAPER_CONSTANTS, FusionConfig
 from coff.fusion.coff import branch_shares, enhancement_x
-from coff.fusion.pipeline import fuse_maps
+from coff.fusion.pipeline import decode_heads, fuse_maps
 
 CALIBRATED_KEYS = tuple(PAPER_CONSTANTS)
 FIXED_CANDIDATES = {
@@ -155,8 +155,7 @@ def detect_cached(detector, frame: CachedFrame, method: str, fusion_cfg: FusionC
     with torch.no_grad():
         fused, infos = fuse_maps(maps[0], list(maps[1:]), frame.transforms, detector.cfg.grid, method, fusion_cfg)
         out = detector.head(fused[None])  # (1, C, H, W) -> head maps
-        dets = detector.decode(out, score_threshold=score_threshold, nms_iou=fusion_cfg.nms_iou,
-                               max_boxes=fusion_cfg.max_boxes, pre_nms=fusion_cfg.pre_nms)[0]
+        dets = decode_heads(detector, out, fusion_cfg, score_threshold)[0]
     return dets, infos
 
 

@@ -21,7 +21,7 @@ from coff.eval.records import Variant
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import MAX_DENSE_SHARE, dense_share
 from coff.fusion.late import late_fusion
-from coff.fusion.pipeline import (MAP_METHODS, METHODS, OPTIONAL_METHODS, build_fusion, detect_frame, points_tensors,
+from coff.fusion.pipeline import (MAP_METHODS, METHODS, OPTIONAL_METHODS, build_fusion, decode_heads, detect_frame, points_tensors,
                                   receiver_grid_views, sender_clouds)
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import sender_to_receiver
@@ -152,8 +152,7 @@ def decode(detector, fused: torch.Tensor, fusion_cfg: FusionConfig, score_thresh
     with torch.no_grad():
         for start in range(0, len(fused), HEAD_BATCH):
             head = detector.head(fused[start:start + HEAD_BATCH])  # (b, C, H, W) -> head maps
-            out += detector.decode(head, score_threshold=score_threshold, nms_iou=fusion_cfg.nms_iou,
-                                   max_boxes=fusion_cfg.max_boxes, pre_nms=fusion_cfg.pre_nms)
+            out += decode_heads(detector, head, fusion_cfg, score_threshold)
     return out
 
 

@@ -176,9 +176,14 @@ def fuse_frame(detector, frame: CoopFrame, method: str, cfg: FusionConfig) -> Te
     return fuse_frame_with_info(detector, frame, method, cfg)[0]
 
 
+def decode_heads(detector, out, cfg: FusionConfig, score_threshold: float) -> list[Detections]:
+    """Head maps -> boxes with the config's decode constants (NMS IoU and the two caps): every decode goes here."""
+    return detector.decode(out, score_threshold=score_threshold, nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes,
+                           pre_nms=cfg.pre_nms)
+
+
 def _decode(detector, maps: Tensor, cfg: FusionConfig, score_threshold: float) -> list[Detections]:
-    return detector.decode(detector.head(maps), score_threshold=score_threshold,
-                           nms_iou=cfg.nms_iou, max_boxes=cfg.max_boxes, pre_nms=cfg.pre_nms)
+    return decode_heads(detector, detector.head(maps), cfg, score_threshold)
 
 
 @torch.no_grad()

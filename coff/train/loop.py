@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from coff.data.types import CoopFrame
-from coff.fusion.pipeline import TRAINABLE_METHODS, fuse_frame
+from coff.fusion.pipeline import TRAINABLE_METHODS, decode_heads, fuse_frame
 from coff.model.config import ModelConfig, TrainConfig
 from coff.model.detector import CooperativeDetector
 from coff.model.head import HeadOutput
@@ -423,8 +423,7 @@ def validate(detector: CooperativeDetector, frames: Sequence[CoopFrame], fusion:
         gt = seen_boxes(frame, detector.cfg.grid, min_points)  # the cooperative rule, for every method
         out = detector.head(fused_map(detector, frame, fusion, fusion_cfg)[None])
         losses.append(float(detector.loss(out, [torch.from_numpy(gt)])["total"]))
-        det = detector.decode(out, score_threshold=0.1, nms_iou=fusion_cfg.nms_iou,
-                              max_boxes=fusion_cfg.max_boxes, pre_nms=fusion_cfg.pre_nms)[0]
+        det = decode_heads(detector, out, fusion_cfg, 0.1)[0]
         scored.append(FrameEval.from_detections(det, gt))
     detector.train(was_training)
     summary = evaluate(scored, iou_threshold=iou, score_threshold=score_threshold)["all"] if scored else {}

@@ -27,7 +27,7 @@ from coff.data.errors import DataError
 from coff.data.types import AgentObservation, Detections
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import MAX_DENSE_SHARE, DefenceConfig, dense_share, filter_detections, flag_refuted
-from coff.fusion.pipeline import build_fusion, receiver_grid_views
+from coff.fusion.pipeline import build_fusion, decode_heads, receiver_grid_views
 from coff.geometry.transforms import matrix_to_pose, pose_to_matrix, sender_to_receiver
 from coff.model.detector import load_detector
 from coff.model.export import INT8_CALIBRATION_INPUTS
@@ -364,8 +364,7 @@ def _fuse_detect(cfg: ReceiverConfig, detector, own_map: torch.Tensor, accepted:
     out = detector.head(fused[None])  # the RPN runs here with split "extractor"
     seconds["rpn_head"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    detections = detector.decode(out, score_threshold=cfg.score_threshold, nms_iou=cfg.fusion_cfg.nms_iou,
-                                 max_boxes=cfg.fusion_cfg.max_boxes, pre_nms=cfg.fusion_cfg.pre_nms)[0]
+    detections = decode_heads(detector, out, cfg.fusion_cfg, cfg.score_threshold)[0]
     seconds["nms"] = time.perf_counter() - t0
     return FusedFrame(detections, method, accepted, list(masks.cpu().numpy()), T_s2r, seconds, implausible)
 
