@@ -36,21 +36,20 @@ def dense_map_bytes(shape: tuple[int, int, int], bytes_per_value: int = FLOAT32_
     return int(c) * int(h) * int(w) * int(bytes_per_value)
 
 
-def cell_index_bytes(n_cells: int) -> int:
-    """Smallest unsigned integer width (2 or 4 bytes) that indexes ``n_cells`` flat cells."""
-    return 2 if n_cells <= 2 ** 16 else 4
+def cell_bitmap_bytes(n_cells: int) -> int:
+    """Bytes of a one-bit-per-cell occupancy bitmap of ``n_cells`` cells (the wire's cell index)."""
+    return (int(n_cells) + 7) // 8
 
 
 def sparse_map_bytes(n_nonzero_cells: int, shape: tuple[int, int, int],
                      bytes_per_value: int = FLOAT16_BYTES) -> int:
-    """Bytes of a cell-sparse map: a uint32 count, one flat index per non-zero cell, C values each.
+    """Bytes of a cell-sparse map, uncompressed: a bitmap of the H x W cells, then C values per non-zero cell.
 
     Cell-sparse (not element-sparse) because the encoder zeroes whole background cells, so a cell
-    is either empty or carries all C channels.
+    is either empty or carries all C channels.  The layout is the wire's (docs/wire-format.md).
     """
     c, h, w = shape
-    per_cell = cell_index_bytes(h * w) + int(c) * int(bytes_per_value)
-    return 4 + int(n_nonzero_cells) * per_cell
+    return cell_bitmap_bytes(h * w) + int(n_nonzero_cells) * int(c) * int(bytes_per_value)
 
 
 def nonzero_cells(feature_map) -> int:

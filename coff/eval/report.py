@@ -36,7 +36,7 @@ PAPER_TEXT = {
 }
 FEATURE_ENCODING_TEXT = {
     "wire": "real signed V2V messages (coff.v2v.message defaults: cell-sparse fp16 + zstd, ECDSA signature)",
-    "sparse16": "cell-sparse fp16 maps (flat cell index + C fp16 values per non-empty cell; coff.v2v absent)",
+    "sparse16": "cell-sparse fp16 maps (a bitmap of the cells + C fp16 values per non-empty cell; coff.v2v absent)",
 }
 PAPER_METRIC_NOTE = (
     "The paper's \"precision\" column is described as \"comparing the true detected vehicles against the "

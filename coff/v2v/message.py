@@ -33,8 +33,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from coff.geometry.grid import BEVGrid
 
 MAGIC = b"COFF"
-WIRE_VERSION = 3  # 2 added the header's codec and cells, 3 the sparse4 encoding; 1 and 2 are still read
-READ_VERSIONS = (1, 2, 3)
+WIRE_VERSION = 4  # 2 added the header's codec and cells, 3 the sparse4 encoding, 4 the bitmap cell index
+READ_VERSIONS = (1, 2, 3, 4)
 _PREFIX = struct.Struct(">4sHI")  # magic, version, header length
 _SIG_LEN = struct.Struct(">H")
 MAX_HEADER_BYTES = 4096
@@ -52,6 +52,11 @@ _LEVELS = {"int8": 127, "sparse8": 127, "sparse4": 7}  # symmetric steps each si
 _QUANTISED = tuple(_LEVELS)
 _SPARSE = ("sparse32", "sparse16", "sparse8", "sparse4")
 _SINCE_VERSION = {"sparse4": 3}  # encodings a lower version cannot carry
+# A sparse payload's cell index: flat h*W+w per cell (u2/u4, versions 1-3), or one bit per cell of the
+# grid (version 4): at 2,400-3,700 selected cells of a 100 x 176 wire grid the bitmap compresses to
+# ~0.6 kB against ~5-7 kB of zstd-compressed u2 indices (docs/wire-format.md, "Versions")
+BITMAP = "bitmap"
+_INDEX_DTYPES = ("u2", "u4", BITMAP)
 
 
 class RejectReason(str, enum.Enum):
@@ -111,7 +116,7 @@ class MessageHeader:
     payload_len: int  # bytes on the wire
     raw_len: int  # bytes after decompression (exactly)
     nnz: int = 0  # non-zero cells, sparse encodings only
-    index_dtype: str = ""  # "u2" or "u4", sparse encodings only
+    index_dtype: str = ""  # sparse encodings only: "bitmap" (version 4), or "u2" / "u4" flat indices
     scale: tuple[float, ...] = ()  # int8 / sparse8 / sparse4 step: 1 value (per tensor) or C (per channel)
     encode_us: int = 0  # sender time from capture to these bytes (feature + message encode), us
     sent_ns: int = 0  # sender wall clock when the bytes were made (transport latency, not freshness)
@@ -151,8 +156,12 @@ class Envelope:
 # --------------------------------------------------------------------------------------------
 # encoding
 
-def _index_dtype(H: int, W: int) -> str:
-    return "u2" if H * W <= 2**16 else "u4"
+def _index_bytes(header: "MessageHeader") -> int:
+    """Bytes of a sparse payload's cell index: a bitmap of the grid, or one flat index per cell."""
+    _, H, W = header.shape
+    if header.index_dtype == BITMAP:
+        return (H * W + 7) // 8
+    return header.nnz * (2 if header.index_dtype == "u2" else 4)
 
 
 def _quantise(values: np.ndarray, per_channel: bool, channel_axis: int, levels: int = 127) -> tuple[np.ndarray, np.ndarray]:
@@ -211,15 +220,16 @@ def encode_payload(features: np.ndarray, encoding: str, per_channel: bool = True
     if encoding in _SPARSE:
         occupied = np.flatnonzero(np.any(fmap != 0, axis=0).reshape(-1))  # (nnz,) flat h*W+w
         values = fmap.reshape(C, H * W)[:, occupied].T  # (nnz, C): one row per occupied cell
-        index_dtype = _index_dtype(H, W)
-        fields.update(nnz=int(len(occupied)), index_dtype=index_dtype)
+        fields.update(nnz=int(len(occupied)), index_dtype=BITMAP)
         if encoding in _QUANTISED:
             q, step = _quantise(values, per_channel, channel_axis=1, levels=_LEVELS[encoding])
             fields["scale"] = tuple(float(s) for s in step)
             value_bytes = (_pack_nibbles(q) if encoding == "sparse4" else q).tobytes()
         else:
             value_bytes = values.astype(_VALUE_DTYPE[encoding]).tobytes()
-        raw = occupied.astype(">" + index_dtype).tobytes() + value_bytes
+        mask = np.zeros(H * W, dtype=bool)
+        mask[occupied] = True
+        raw = np.packbits(mask).tobytes() + value_bytes  # bit k (most significant first) = flat cell k
     elif encoding == "int8":
         q, step = _quantise(fmap, per_channel, channel_axis=0)
         fields["scale"] = tuple(float(s) for s in step)
@@ -303,7 +313,7 @@ def _parse_grid(v) -> dict:
 
 _HEADER_KEYS = {f.name for f in MessageHeader.__dataclass_fields__.values()}
 _V2_KEYS = {"codec", "cells"}
-_KEYS_OF_VERSION = {1: _HEADER_KEYS - _V2_KEYS, 2: _HEADER_KEYS, 3: _HEADER_KEYS}
+_KEYS_OF_VERSION = {1: _HEADER_KEYS - _V2_KEYS, 2: _HEADER_KEYS, 3: _HEADER_KEYS, 4: _HEADER_KEYS}
 
 
 def parse_header(header_bytes: bytes) -> MessageHeader:
@@ -341,8 +351,10 @@ def _parse_header(header_bytes: bytes) -> MessageHeader:
     if _as_str(d, "dtype") != "float32":
         raise Rejected(RejectReason.MALFORMED, "header field 'dtype' must be 'float32'")
     index_dtype = _as_str(d, "index_dtype")
-    if index_dtype not in (("u2", "u4") if encoding in _SPARSE else ("",)):
+    if index_dtype not in (_INDEX_DTYPES if encoding in _SPARSE else ("",)):
         raise Rejected(RejectReason.MALFORMED, f"index_dtype {index_dtype!r} does not fit encoding {encoding}")
+    if index_dtype == BITMAP and version < 4:
+        raise Rejected(RejectReason.MALFORMED, "index_dtype bitmap needs version 4")
     return MessageHeader(
         sender=_as_int(d, "sender", 0, 2**31), seq=_as_int(d, "seq"), gen_ns=_as_int(d, "gen_ns"),
         scenario=_as_str(d, "scenario"), frame=_as_str(d, "frame"), pose=_as_floats(d, "pose", 6),
@@ -388,8 +400,7 @@ def expected_raw_len(header: MessageHeader) -> int:
     """Exact decompressed payload size implied by shape, encoding and nnz."""
     C, H, W = header.shape
     if header.encoding in _SPARSE:
-        index_bytes = 2 if header.index_dtype == "u2" else 4
-        return header.nnz * (index_bytes + _cell_value_bytes(header.encoding, C))
+        return _index_bytes(header) + header.nnz * _cell_value_bytes(header.encoding, C)
     return C * H * W * np.dtype(_VALUE_DTYPE[header.encoding]).itemsize
 
 
@@ -458,12 +469,9 @@ def decode_payload(envelope: Envelope, limits: Limits = Limits()) -> np.ndarray:
     C, H, W = h.shape
     value_dtype = np.dtype(_VALUE_DTYPE[h.encoding])
     if h.encoding in _SPARSE:
-        index_bytes = h.nnz * (2 if h.index_dtype == "u2" else 4)
-        cells = np.frombuffer(raw, dtype=">" + h.index_dtype, count=h.nnz).astype(np.int64)  # (nnz,)
-        if h.nnz and (cells[-1] >= H * W or np.any(np.diff(cells) <= 0)):
-            raise Rejected(RejectReason.MALFORMED, "sparse indices must be strictly increasing and < H*W")
+        cells = _cell_index(raw, h)
         row = _cell_value_bytes(h.encoding, C) // value_dtype.itemsize  # one row per cell
-        values = np.frombuffer(raw, dtype=value_dtype, offset=index_bytes).reshape(h.nnz, row)
+        values = np.frombuffer(raw, dtype=value_dtype, offset=_index_bytes(h)).reshape(h.nnz, row)
         if h.encoding == "sparse4":
             values = _unpack_nibbles(values, C)
         values = values.astype(np.float32)
@@ -476,6 +484,23 @@ def decode_payload(envelope: Envelope, limits: Limits = Limits()) -> np.ndarray:
     if h.encoding == "int8":
         fmap *= np.asarray(h.scale, dtype=np.float32).reshape(-1, 1, 1)
     return fmap
+
+
+def _cell_index(raw: bytes, h: MessageHeader) -> np.ndarray:
+    """(nnz,) increasing flat cells of a sparse payload, checked against the header."""
+    _, H, W = h.shape
+    if h.index_dtype == BITMAP:
+        bits = np.unpackbits(np.frombuffer(raw, dtype=np.uint8, count=_index_bytes(h)))
+        if bits[H * W:].any():
+            raise Rejected(RejectReason.MALFORMED, "cell bitmap sets bits past the grid's H*W cells")
+        cells = np.flatnonzero(bits[:H * W])
+        if len(cells) != h.nnz:
+            raise Rejected(RejectReason.MALFORMED, f"cell bitmap holds {len(cells)} cells, header nnz {h.nnz}")
+        return cells
+    cells = np.frombuffer(raw, dtype=">" + h.index_dtype, count=h.nnz).astype(np.int64)
+    if h.nnz and (cells[-1] >= H * W or np.any(np.diff(cells) <= 0)):
+        raise Rejected(RejectReason.MALFORMED, "sparse indices must be strictly increasing and < H*W")
+    return cells
 
 
 def decode_message(data: bytes, public_key: ec.EllipticCurvePublicKey | None = None,

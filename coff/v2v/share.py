@@ -31,8 +31,8 @@ from coff.v2v.wire_sizes import SIGNATURE_BYTES
 
 ALL_CELLS = "occupied"  # the header's ``cells`` of a message without selection
 # What the V2V nodes send by default (docs/benchmarks.md "Message settings"): 4-bit values of the
-# cells near what the sender's own head scores a car >= 0.1, on the codec weights of BROADCAST_WEIGHTS
-BROADCAST_ENCODING, BROADCAST_SELECT = "sparse4", "0.1:2"
+# cells near what the sender's own head scores a car >= 0.05, on the codec weights of BROADCAST_WEIGHTS
+BROADCAST_ENCODING, BROADCAST_SELECT = "sparse4", "0.05:2"
 BROADCAST_MESSAGE = f"{BROADCAST_ENCODING},select={BROADCAST_SELECT}"
 BROADCAST_WEIGHTS = {m: BROADCAST_METHOD_WEIGHTS[m] for m in ("ego", "fcooper", "coff", "attfuse")}  # the nodes' --fusion
 

@@ -23,12 +23,12 @@ def test_sparse_map_counts_cells_not_elements():
     m[5, 99, 87] = 0.5
     assert bandwidth.nonzero_cells(m) == 3
     assert bandwidth.nonzero_cells(m.numpy()) == 3
-    # 8800 cells fit a uint16 index: 4-byte count + 3 * (2 + 128 * 2)
-    assert bandwidth.sparse_map_bytes(3, (128, 100, 88)) == 4 + 3 * 258
-    assert bandwidth.sparse_map_bytes(3, (128, 100, 88), bandwidth.FLOAT32_BYTES) == 4 + 3 * (2 + 512)
-    # a 360-degree grid (352 x 200 = 70,400 cells) needs uint32 indices
-    assert bandwidth.cell_index_bytes(352 * 200) == 4
-    assert bandwidth.sparse_map_bytes(1, (128, 200, 352)) == 4 + 4 + 256
+    # 8,800 cells: a 1,100-byte bitmap, then 3 cells of 128 fp16 values
+    assert bandwidth.sparse_map_bytes(3, (128, 100, 88)) == 1100 + 3 * 256
+    assert bandwidth.sparse_map_bytes(3, (128, 100, 88), bandwidth.FLOAT32_BYTES) == 1100 + 3 * 512
+    # a 360-degree grid of 352 x 200 = 70,400 cells; an odd count rounds up to whole bytes
+    assert bandwidth.cell_bitmap_bytes(352 * 200) == 8800 and bandwidth.cell_bitmap_bytes(9) == 2
+    assert bandwidth.sparse_map_bytes(1, (128, 200, 352)) == 8800 + 256
 
 
 def test_map_payloads_agree_with_the_formulas():
@@ -39,8 +39,8 @@ def test_map_payloads_agree_with_the_formulas():
     sizes = bandwidth.map_payloads(m)
     assert sizes["dense32"] == 16 * 64 * 4
     assert sizes["dense16"] == 16 * 64 * 2
-    assert sizes["sparse16"] == 4 + 10 * (2 + 32)
-    assert sizes["sparse32"] == 4 + 10 * (2 + 64)
+    assert sizes["sparse16"] == 8 + 10 * 32  # an 8-byte bitmap of 64 cells
+    assert sizes["sparse32"] == 8 + 10 * 64
 
 
 def test_boxes_and_link_budget():

@@ -1,4 +1,4 @@
-"""Fuzzing: random and mutated messages (versions 1 and 2, full maps and codec payloads) raise nothing but
+"""Fuzzing: random and mutated messages (versions 1, 3 and 4, full maps and codec payloads) raise nothing but
 Rejected (>= 10,000 examples in all)."""
 import json
 import struct
@@ -16,6 +16,7 @@ from coff.model.codec import ChannelCodec
 from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec
 from coff.v2v.keys import TrustStore, generate_private_key
 from coff.v2v.message import Limits, Rejected, decode_message, encode_message
+from wire_versions import as_version
 
 # A small map keeps each example fast; the decoder's logic does not depend on the size.
 SHAPE = (8, 20, 16)
@@ -45,20 +46,9 @@ def _valid_code(encoding: str) -> bytes:
                           private_key=KEY, codec="c4", cells="score>=0.3+2;requested:score>=0.1")
 
 
-def _as_version_1(data: bytes) -> bytes:
-    """The same map as a version-1 sender framed it (no codec, no cells), signed again."""
-    header_len = struct.unpack_from(">I", data, 6)[0]
-    header = json.loads(data[10:10 + header_len])
-    payload = data[10 + header_len:10 + header_len + header["payload_len"]]
-    header = {k: v for k, v in header.items() if k not in ("codec", "cells")} | {"version": 1}
-    header_bytes = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
-    signed = struct.pack(">4sHI", b"COFF", 1, len(header_bytes)) + header_bytes + payload
-    signature = KEY.sign(signed, ec.ECDSA(hashes.SHA256()))
-    return signed + struct.pack(">H", len(signature)) + signature
-
-
 VALID = [_valid(e, c) for e in ("dense32", "int8", "sparse16", "sparse8", "sparse4") for c in ("none", "zstd", "lz4")]
-VALID_V1 = [_as_version_1(_valid(e, "zstd")) for e in ("sparse16", "int8")]
+VALID_V1 = [as_version(_valid(e, "zstd"), 1, KEY) for e in ("sparse16", "int8")]
+VALID_V3 = [as_version(_valid(e, "zstd"), 3, KEY) for e in ("sparse16", "sparse4")]
 VALID_CODE = [_valid_code(e) for e in ("sparse16", "sparse8", "sparse4", "dense16")]
 
 
@@ -82,7 +72,7 @@ def test_random_bytes(data):
 
 @st.composite
 def mutated(draw):
-    data = bytearray(draw(st.sampled_from(VALID + VALID_V1 + VALID_CODE)))
+    data = bytearray(draw(st.sampled_from(VALID + VALID_V1 + VALID_V3 + VALID_CODE)))
     kind = draw(st.sampled_from(["flip", "truncate", "extend", "length", "splice", "field"]))
     if kind == "flip":
         for _ in range(draw(st.integers(1, 8))):
@@ -164,10 +154,13 @@ def test_mutated_messages_through_a_codec_receiver(data):
 
 
 def test_unmutated_messages_decode():
-    for data in VALID + VALID_V1:
+    for data in VALID + VALID_V1 + VALID_V3:
         header, fmap = decode_message(data, KEY.public_key(), limits=LIMITS)
         assert fmap.shape == SHAPE and header.seq == 3
     assert {decode_message(d)[0].version for d in VALID_V1} == {1}
+    assert {decode_message(d)[0].index_dtype for d in VALID_V3} == {"u2"}
+    for encoding, old in zip(("sparse16", "sparse4"), VALID_V3):  # the same map in versions 3 and 4
+        assert np.array_equal(decode_message(old)[1], decode_message(_valid(encoding, "zstd"))[1])
     for data in VALID_CODE:
         header, code = decode_message(data, KEY.public_key(), limits=LIMITS)
         assert code.shape == CODE_SHAPE and header.codec == "c4" and header.cells.startswith("score>=0.3")

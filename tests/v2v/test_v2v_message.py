@@ -9,6 +9,7 @@ import zstandard
 
 from coff.geometry.grid import BEVGrid
 from coff.v2v.keys import generate_private_key
+from wire_versions import as_version
 from coff.v2v.message import (COMPRESSIONS, ENCODINGS, LOSSLESS_ENCODINGS, MAGIC, Limits, MessageHeader,
                               Rejected, RejectReason, WIRE_VERSION, decode_message, encode_message, parse_envelope)
 
@@ -54,16 +55,17 @@ def test_round_trip_every_encoding(encoding, compression):
 def test_byte_layout_matches_the_documented_format():
     data = message(encoding="sparse16", compression="none")
     magic, version, header_len = struct.unpack_from(">4sHI", data, 0)
-    assert magic == MAGIC == b"COFF" and version == WIRE_VERSION == 3
+    assert magic == MAGIC == b"COFF" and version == WIRE_VERSION == 4
     header = json.loads(data[10:10 + header_len])
     assert list(header) == sorted(header)  # canonical: sorted keys
     payload_end = 10 + header_len + header["payload_len"]
     (sig_len,) = struct.unpack_from(">H", data, payload_end)
     assert payload_end + 2 + sig_len == len(data) and 64 <= sig_len <= 72  # DER P-256
-    occupied = np.flatnonzero(np.any(sparse_map() != 0, axis=0))
-    indices = np.frombuffer(data, dtype=">u2", count=header["nnz"], offset=10 + header_len)
-    assert header["nnz"] == len(occupied) and np.array_equal(indices, occupied)
-    assert header["raw_len"] == header["payload_len"] == len(occupied) * (2 + 128 * 2)
+    occupied = np.any(sparse_map() != 0, axis=0).reshape(-1)
+    bitmap_bytes = 100 * 88 // 8  # one bit per cell, most significant bit first
+    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8, count=bitmap_bytes, offset=10 + header_len))
+    assert header["index_dtype"] == "bitmap" and header["nnz"] == occupied.sum() and np.array_equal(bits, occupied)
+    assert header["raw_len"] == header["payload_len"] == bitmap_bytes + occupied.sum() * 128 * 2
 
 
 def test_sparse_beats_dense_and_default_fits_the_link():
@@ -79,11 +81,12 @@ def test_sparse4_packs_two_values_per_byte_low_nibble_first():
     data = message(fmap, encoding="sparse4", compression="none", grid=BEVGrid(x_range=(0.0, 4.0), y_range=(0.0, 3.2)))
     header = parse_envelope(data).header
     payload = bytes(parse_envelope(data).payload)
-    assert header.nnz == 2 and header.raw_len == 2 * (2 + 2) and header.version == 3
-    assert np.frombuffer(payload, ">u2", count=2).tolist() == [1 * 5 + 2, 3 * 5 + 4]
+    assert header.nnz == 2 and header.raw_len == 3 + 2 * 2 and header.version == 4
+    # 20 cells, 3 bitmap bytes: flat cells 7 and 19 set, most significant bit first, 4 pad bits
+    assert payload[:3] == bytes([0b00000001, 0b00000000, 0b00010000])
     # cell (1, 2): low nibble 7, high nibble -7 = 0x9; then 7 and a zero pad nibble
     # cell (3, 4): -1 = 0xF and 2; then -7 = 0x9 and the pad
-    assert payload[4:] == bytes([0x97, 0x07, 0x2F, 0x09])
+    assert payload[3:] == bytes([0x97, 0x07, 0x2F, 0x09])
     _, decoded = decode_message(data)
     np.testing.assert_allclose(decoded, fmap, atol=1e-6)
 
@@ -92,13 +95,47 @@ def test_sparse4_is_half_of_sparse8_and_no_older_version_carries_it():
     fmap = sparse_map()
     raw = {e: parse_envelope(message(fmap, encoding=e, compression="none")).header.raw_len for e in ("sparse8", "sparse4")}
     nnz = parse_envelope(message(fmap, encoding="sparse4")).header.nnz
-    assert raw == {"sparse8": nnz * (2 + 128), "sparse4": nnz * (2 + 64)}
-    base = parse_envelope(message(fmap, encoding="sparse4", compression="none"))
+    assert raw == {"sparse8": 1100 + nnz * 128, "sparse4": 1100 + nnz * 64}  # a 1,100-byte bitmap of 100 x 88
+    base = parse_envelope(as_version(message(fmap, encoding="sparse4", compression="none"), 3))
     header = MessageHeader(**{**base.header.__dict__, "version": 2}).to_json_bytes()
     forged = struct.pack(">4sHI", MAGIC, 2, len(header)) + header + bytes(base.payload) + struct.pack(">H", 0)
     with pytest.raises(Rejected, match="needs version 3") as err:
         decode_message(forged)
     assert err.value.reason is RejectReason.MALFORMED
+
+
+@pytest.mark.parametrize("encoding", ["sparse16", "sparse4"])
+def test_version_3_flat_indices_read_as_the_same_map(encoding):
+    new = message(encoding=encoding)
+    old = as_version(new, 3, KEY)
+    header = parse_envelope(old).header
+    assert header.version == 3 and header.index_dtype == "u2" and header.raw_len == header.nnz * (2 + {"sparse16": 256, "sparse4": 64}[encoding])
+    assert np.array_equal(decode_message(old, KEY.public_key())[1], decode_message(new)[1])
+    assert len(new) < len(old)  # the bitmap is the smaller index once compressed
+
+
+def _reframed(data: bytes, raw: bytes, **header_changes) -> bytes:
+    """``data`` with its uncompressed payload replaced by ``raw`` (header fields changed), unsigned."""
+    base = parse_envelope(data).header
+    header = MessageHeader(**{**base.__dict__, **header_changes, "payload_len": len(raw), "raw_len": len(raw)})
+    header_bytes = header.to_json_bytes()
+    return struct.pack(">4sHI", MAGIC, header.version, len(header_bytes)) + header_bytes + raw + struct.pack(">H", 0)
+
+
+def test_a_bitmap_that_disagrees_with_its_header_is_malformed():
+    fmap = np.zeros((2, 3, 5), np.float32)  # 15 cells: a 2-byte bitmap with one pad bit
+    fmap[:, 0, 1] = [1.0, 2.0]
+    grid = BEVGrid(x_range=(0.0, 4.0), y_range=(0.0, 2.4))
+    data = message(fmap, encoding="sparse32", compression="none", grid=grid)
+    raw = bytes(parse_envelope(data).payload)
+    assert raw[:2] == bytes([0b01000000, 0]) and decode_message(data)[1][1, 0, 1] == 2.0
+    cases = {"a pad bit set": (bytes([0b01000000, 0b00000001]) + raw[2:], {}, "past the grid"),
+             "two cells, nnz 1": (bytes([0b01100000, 0]) + raw[2:], {}, "holds 2 cells"),
+             "a bitmap at version 3": (raw, {"version": 3}, "needs version 4")}
+    for name, (forged_raw, changes, reason) in cases.items():
+        with pytest.raises(Rejected, match=reason) as err:
+            decode_message(_reframed(data, forged_raw, **changes))
+        assert err.value.reason is RejectReason.MALFORMED, name
 
 
 def test_per_tensor_int8_has_one_scale():

@@ -14,6 +14,7 @@ from coff.v2v.checks import CheckConfig, MessageChecker, ReceiverSpec
 from coff.v2v.keys import TrustStore, generate_keys, load_private_key
 from coff.v2v.message import (MAGIC, Rejected, RejectReason, decode_message, encode_message, parse_envelope)
 from coff.v2v.share import (MessageConfig, compose, confident_cells, requested_cells, round_trip, wire_shape)
+from wire_versions import as_version
 
 NOW = 1_700_000_000_000_000_000
 
@@ -125,14 +126,9 @@ def test_round_trip_sizes_and_maps():
 
 def _v1_message(fmap: np.ndarray) -> bytes:
     """A message exactly as a version-1 sender wrote it (no codec, no cells in the header)."""
-    v2 = parse_envelope(encode_message(fmap, sender=2, seq=1, gen_ns=NOW, scenario="s", frame="000001",
-                                       pose=np.zeros(6), grid=tiny_model_config().grid, model="m",
-                                       encoding="sparse16", compression="zstd"))
-    header = {k: v for k, v in json.loads(bytes(v2.signed_bytes[10:10 + len(v2.signed_bytes) - 10 - len(v2.payload)]))
-              .items() if k not in ("codec", "cells")}
-    header["version"] = 1
-    header_bytes = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
-    return struct.pack(">4sHI", MAGIC, 1, len(header_bytes)) + header_bytes + bytes(v2.payload) + struct.pack(">H", 0)
+    return as_version(encode_message(fmap, sender=2, seq=1, gen_ns=NOW, scenario="s", frame="000001",
+                                     pose=np.zeros(6), grid=tiny_model_config().grid, model="m",
+                                     encoding="sparse16", compression="zstd"), 1)
 
 
 def test_version_1_messages_are_still_read_as_full_maps():
