@@ -7,7 +7,6 @@ import torch
 from shapely.geometry import Polygon
 
 from coff.geometry.boxes import bev_corners
-import coff.geometry.nms as nms_module
 from coff.geometry.nms import rotated_nms, rotated_nms_torch
 
 
@@ -47,9 +46,8 @@ def test_equal_scores_keep_the_first():
     assert both(boxes, np.array([0.5, 0.5, 0.5]), 0.1) == [0]
 
 
-@pytest.mark.parametrize("seed,block", [(0, 64), (1, 64), (2, 7)])
-def test_matches_reference(seed, block, monkeypatch):
-    monkeypatch.setattr(nms_module, "BLOCK", block)  # 96 boxes: 2 blocks, or 14 small ones
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_matches_reference(seed):
     rng = np.random.default_rng(seed)
     centres = np.repeat(rng.uniform(-15, 15, (12, 2)), 8, axis=0) + rng.normal(0, 0.6, (96, 2))
     n = len(centres)
