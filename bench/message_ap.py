@@ -28,8 +28,8 @@ from coff.eval.received import selected_senders
 from coff.eval.records import EvalConfig
 from coff.eval.stats import bootstrap_ci, paired_difference
 from coff.fusion.config import FusionConfig
-from coff.fusion.pipeline import decode_heads, fuse_maps
-from coff.model.detector import load_detector, trained_fusion
+from coff.fusion.pipeline import decode_heads, fuse_maps, trained_alignment
+from coff.model.detector import load_detector
 from coff.v2v.share import MessageConfig
 
 BUDGET_BYTES = 37_500  # issue #20: 0.3 Mbit per message
@@ -64,7 +64,9 @@ def main(argv=None) -> int:
         if (method, method) not in runs:
             runs.append((method, method))
     detectors = {w: load_detector(w) for w in {w for _, w in runs}}
-    fusion = {w: FusionConfig.from_dict(trained_fusion(w)) for w in detectors}
+    # what coff eval fuses and decodes with: the default constants and caps, each weights' own alignment
+    # (their YAML's fusion block records the training run, whose validation decoded at most 100 boxes)
+    fusion = {w: FusionConfig(align=trained_alignment(w)) for w in detectors}
     eval_cfg = EvalConfig()
     dataset = OPV2VDataset(args.data, args.split)
     n = len(dataset) if args.max_frames is None else min(args.max_frames, len(dataset))

@@ -398,7 +398,7 @@ def bandwidth_section(summary: dict, figs: dict, out: Path) -> list[str]:
             f"are counted as {FEATURE_ENCODING_TEXT.get(bw['feature_encoding'], bw['feature_encoding'])}; late "
             "fusion sends 8 float32 per box (every box the sender decodes above the cache threshold 0.05); "
             "Cooper sends every raw point as 4 float32. The `map as ...` rows are the same maps under other "
-            "encodings (dense: every cell; sparse: flat cell index + C values per non-empty cell).", "",
+            "encodings (dense: every cell; sparse: a bitmap of the cells + C values per non-empty cell).", "",
             _md_table(["payload", "bytes / frame (all senders)", "Mbit / frame", "frame fits 2.7 Mbit",
                        "bytes / sender message", "message fits 2.7 Mbit", "AP@0.5 (%)"], rows), "",
             "\"Frame fits\" assumes one 27 Mbit/s channel shared by every sender; \"message fits\" gives each "
