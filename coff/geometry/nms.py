@@ -8,8 +8,8 @@ not yet suppressed, first by their footprints' bounding boxes, then, where those
 exact rotated IoU of one pair (the Sutherland-Hodgman clipping of :mod:`coff.geometry.iou`, written
 for a single pair).  A crowded 360° parking lot sends ~2,500 candidates; the vectorised greedy
 blocks this replaces spent ~30 ms there on one thread, in ~50 calls of batched clipping that also
-clipped pairs of boxes already suppressed (docs/benchmarks.md, "Receiver").  IoU is computed in
-float64 whatever the input dtype.
+clipped pairs of boxes already suppressed (docs/benchmarks.md, "Receiver real time (360°)").
+IoU is computed in float64 whatever the input dtype.
 """
 from __future__ import annotations
 

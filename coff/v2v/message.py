@@ -54,7 +54,7 @@ _SPARSE = ("sparse32", "sparse16", "sparse8", "sparse4")
 _SINCE_VERSION = {"sparse4": 3}  # encodings a lower version cannot carry
 # A sparse payload's cell index: flat h*W+w per cell (u2/u4, versions 1-3), or one bit per cell of the
 # grid (version 4): at 2,400-3,700 selected cells of a 100 x 176 wire grid the bitmap compresses to
-# ~0.6 kB against ~5-7 kB of zstd-compressed u2 indices (docs/wire-format.md, "Versions")
+# ~0.6 kB against 4.5-6.0 kB of zstd-compressed u2 indices (docs/wire-format.md, "Versions")
 BITMAP = "bitmap"
 _INDEX_DTYPES = ("u2", "u4", BITMAP)
 
