@@ -9,33 +9,24 @@ from __future__ import annotations
 import json
 import struct
 
-import lz4.frame
-import numpy as np
-import zstandard
 from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.asymmetric import ec
 
-from coff.v2v.message import parse_envelope
-
-_COMPRESS = {"none": bytes, "zstd": lambda raw: zstandard.ZstdCompressor(level=3).compress(raw),
-             "lz4": lz4.frame.compress}
-_DECOMPRESS = {"none": bytes, "zstd": lambda payload: zstandard.ZstdDecompressor().decompress(payload),
-               "lz4": lz4.frame.decompress}
+from coff.v2v.message import _cell_index, _compress, _decompress, _index_bytes, parse_envelope
 
 
 def as_version(data: bytes, version: int, key=None) -> bytes:
     """``data`` (a version-4 message) as a version-``version`` sender would have framed it."""
     envelope = parse_envelope(data)
     header = json.loads(bytes(envelope.signed_bytes[10:len(envelope.signed_bytes) - len(envelope.payload)]))
-    raw = _DECOMPRESS[header["compression"]](bytes(envelope.payload))
+    raw = _decompress(envelope.payload, envelope.header)
     if header["index_dtype"] == "bitmap":
         _, H, W = header["shape"]
-        bits = np.unpackbits(np.frombuffer(raw, np.uint8, count=(H * W + 7) // 8))[:H * W]
         index_dtype = "u2" if H * W <= 2**16 else "u4"
-        cells = np.flatnonzero(bits).astype(">" + index_dtype)
-        raw = cells.tobytes() + raw[(H * W + 7) // 8:]
+        cells = _cell_index(raw, envelope.header).astype(">" + index_dtype)
+        raw = cells.tobytes() + raw[_index_bytes(envelope.header):]
         header["index_dtype"] = index_dtype
-    payload = _COMPRESS[header["compression"]](raw)
+    payload = _compress(raw, header["compression"])
     header.update(version=version, raw_len=len(raw), payload_len=len(payload))
     if version == 1:
         header = {k: v for k, v in header.items() if k not in ("codec", "cells")}

@@ -218,7 +218,8 @@ def encode_payload(features: np.ndarray, encoding: str, per_channel: bool = True
     C, H, W = fmap.shape
     fields: dict[str, Any] = {"nnz": 0, "index_dtype": "", "scale": ()}
     if encoding in _SPARSE:
-        occupied = np.flatnonzero(np.any(fmap != 0, axis=0).reshape(-1))  # (nnz,) flat h*W+w
+        occupancy = np.any(fmap != 0, axis=0).reshape(-1)  # (H*W,) bool, flat h*W+w
+        occupied = np.flatnonzero(occupancy)
         values = fmap.reshape(C, H * W)[:, occupied].T  # (nnz, C): one row per occupied cell
         fields.update(nnz=int(len(occupied)), index_dtype=BITMAP)
         if encoding in _QUANTISED:
@@ -227,9 +228,7 @@ def encode_payload(features: np.ndarray, encoding: str, per_channel: bool = True
             value_bytes = (_pack_nibbles(q) if encoding == "sparse4" else q).tobytes()
         else:
             value_bytes = values.astype(_VALUE_DTYPE[encoding]).tobytes()
-        mask = np.zeros(H * W, dtype=bool)
-        mask[occupied] = True
-        raw = np.packbits(mask).tobytes() + value_bytes  # bit k (most significant first) = flat cell k
+        raw = np.packbits(occupancy).tobytes() + value_bytes  # bit k (most significant first) = flat cell k
     elif encoding == "int8":
         q, step = _quantise(fmap, per_channel, channel_axis=0)
         fields["scale"] = tuple(float(s) for s in step)

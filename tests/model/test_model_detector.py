@@ -115,6 +115,7 @@ def test_decode_keeps_a_crowded_lot():
     """A 360-degree parking lot holds ~250 counted cars: 300 separated confident anchors give 300 boxes
     at the decode defaults (FusionConfig's), where the front grid's cap of 100 cut the list."""
     from coff.fusion.config import FusionConfig
+    from coff.fusion.pipeline import decode_heads
     from coff.model.head import HeadOutput
     cfg, _ = load_config(DEFAULT_CONFIG_PATH)
     det = CooperativeDetector(ModelConfig(grid=cfg.grid, block1_layers=0, block2_layers=0)).eval()
@@ -125,9 +126,7 @@ def test_decode_keeps_a_crowded_lot():
     rows, cols = rows.flatten()[:300], cols.flatten()[:300]
     cls[0, 0, rows, cols] = torch.linspace(4.0, 1.0, 300)  # distinct scores, all above 0.5
     out = HeadOutput(cls, torch.zeros(1, A * 7, H, W), torch.zeros(1, A * 2, H, W))
-    fusion = FusionConfig()
-    dets = det.decode(out, score_threshold=0.1, nms_iou=fusion.nms_iou, max_boxes=fusion.max_boxes,
-                      pre_nms=fusion.pre_nms)[0]
+    dets = decode_heads(det, out, FusionConfig(), 0.1)[0]
     assert len(dets) == 300  # the anchors themselves (zero regression), none overlapping
     anchors = det.anchor_head.anchors.view(A, H, W, 7)[0, rows, cols].double().numpy()
     by_place = lambda b: b[np.lexsort((b[:, 1], b[:, 0]))]

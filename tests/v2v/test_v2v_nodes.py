@@ -17,7 +17,7 @@ from coff.cli import main as coff_main
 from coff.data.opv2v import OPV2VDataset
 from coff.fusion.config import FusionConfig
 from coff.eval.encoding import encode_frame
-from coff.fusion.pipeline import detect_frame, fuse_maps
+from coff.fusion.pipeline import decode_heads, detect_frame, fuse_maps
 from coff.model.detector import load_detector
 from coff.v2v.keys import generate_keys
 from coff.v2v.share import BROADCAST_ENCODING, BROADCAST_SELECT, BROADCAST_WEIGHTS
@@ -79,8 +79,7 @@ def _offline(world, stamp: str, senders: list[int], defence: bool = False, messa
     if message:
         encoded = encode_frame(detector, frame, list(range(1, len(frame.agents))), cfg, message)
         fused, _ = fuse_maps(encoded.maps[0], list(encoded.received_maps()), encoded.transforms, detector.cfg.grid, "coff", cfg)
-        dets = detector.decode(detector.head(fused[None]), score_threshold=SCORE_THRESHOLD, nms_iou=cfg.nms_iou,
-                               max_boxes=cfg.max_boxes, pre_nms=cfg.pre_nms)[0]
+        dets = decode_heads(detector, detector.head(fused[None]), cfg, SCORE_THRESHOLD)[0]
     else:
         dets = detect_frame(detector, frame, "coff", cfg, score_threshold=SCORE_THRESHOLD)
     return filter_detections(dets, frame.agents[0].points, DefenceConfig())[0] if defence else dets
@@ -220,9 +219,7 @@ def test_fuse_detect_warps_once_drops_a_dense_sender_and_matches_offline(tmp_pat
     with torch.no_grad():
         maps = [torch.from_numpy({11: honest, 12: dense}[s]) for s in kept]
         fused, _ = fuse_maps(own, maps, T, detector.cfg.grid, "coff", cfg.fusion_cfg)
-        expected = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
-                                   nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes,
-                                   pre_nms=cfg.fusion_cfg.pre_nms)[0]
+        expected = decode_heads(detector, detector.head(fused[None]), cfg.fusion_cfg, cfg.score_threshold)[0]
     assert len(expected) > 0
     np.testing.assert_array_equal(result.detections.boxes, expected.boxes)  # the same work, bit for bit
     np.testing.assert_array_equal(result.detections.scores, expected.scores)

@@ -12,7 +12,7 @@ import torch
 from coff.cli import build_parser
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import DefenceConfig
-from coff.fusion.pipeline import MAP_METHODS, fuse_maps
+from coff.fusion.pipeline import MAP_METHODS, decode_heads, fuse_maps
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import pose_to_matrix, sender_to_receiver
 from coff.model.config import ModelConfig
@@ -104,9 +104,7 @@ def test_receiver_fuses_an_arrived_map_with_attfuse(tmp_path, one_thread):
         own_map = detector.encode(torch.from_numpy(receiver.points))
         fused, _ = fuse_maps(own_map, [sender_map], [T], GRID, "attfuse", FusionConfig())
         fcooper, _ = fuse_maps(own_map, [sender_map], [T], GRID, "fcooper", FusionConfig())
-        expected = detector.decode(detector.head(fused[None]), score_threshold=cfg.score_threshold,
-                                   nms_iou=cfg.fusion_cfg.nms_iou, max_boxes=cfg.fusion_cfg.max_boxes,
-                                   pre_nms=cfg.fusion_cfg.pre_nms)[0]
+        expected = decode_heads(detector, detector.head(fused[None]), cfg.fusion_cfg, cfg.score_threshold)[0]
     assert not torch.equal(fused, fcooper)  # the sender changed the map, and not by a max
     prediction = json.loads((tmp_path / "predictions" / f"{STAMP}.json").read_text())
     assert prediction["fusion"] == "attfuse" and stats["boxes"] == len(expected) == len(prediction["scores"]) > 0
