@@ -21,8 +21,8 @@ from coff.eval.records import Variant
 from coff.fusion.config import FusionConfig
 from coff.fusion.defence import MAX_DENSE_SHARE, dense_share
 from coff.fusion.late import late_fusion
-from coff.fusion.pipeline import (MAP_METHODS, METHODS, OPTIONAL_METHODS, build_fusion, decode_heads, detect_frame, points_tensors,
-                                  receiver_grid_views, sender_clouds)
+from coff.fusion.pipeline import (MAP_METHODS, METHODS, OPTIONAL_METHODS, build_fusion, decode_heads, detect_frame,
+                                  points_tensors, receiver_grid_views, sender_clouds)
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import sender_to_receiver
 

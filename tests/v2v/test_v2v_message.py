@@ -109,7 +109,8 @@ def test_version_3_flat_indices_read_as_the_same_map(encoding):
     new = message(encoding=encoding)
     old = as_version(new, 3, KEY)
     header = parse_envelope(old).header
-    assert header.version == 3 and header.index_dtype == "u2" and header.raw_len == header.nnz * (2 + {"sparse16": 256, "sparse4": 64}[encoding])
+    value_bytes = {"sparse16": 256, "sparse4": 64}[encoding]
+    assert header.version == 3 and header.index_dtype == "u2" and header.raw_len == header.nnz * (2 + value_bytes)
     assert np.array_equal(decode_message(old, KEY.public_key())[1], decode_message(new)[1])
     assert len(new) < len(old)  # the bitmap is the smaller index once compressed
 
