@@ -87,8 +87,6 @@ def prewarm(args, dataset, scenario: str, cav: int, backend: str) -> str:
         fmap = _encode(detector, points)
         compose(detector, fmap, sender_message(BROADCAST_ENCODING, DEFAULT_COMPRESSION, BROADCAST_SELECT))
         detector.head(fmap[None])
-        if detector.codec is not None:
-            detector.codec.restore(detector.codec.compress(fmap[None]))
     g = detector.cfg.grid
     return f"{'360-degree' if g.x_range[0] < 0 else 'front'} x [{g.x_range[0]:g}, {g.x_range[1]:g}] m"
 

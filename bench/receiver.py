@@ -36,7 +36,7 @@ beside it, in the inbox's worker, and only what is left after the encode counts)
 RPN + head + NMS.  The
 columns are the node's ``latency_ms`` keys in stats.jsonl; the free-space defence runs after the
 boxes and is shown apart (``defence``).  ``dense`` is timed around the detector's installed callables
-(``backbone.forward``, ``codec.restore``; whatever the backend put there, so the path is unchanged)
+(``backbone.forward``, ``codec.restore_map``; whatever the backend put there, so the path is unchanged)
 plus the node's ``rpn_head``.  Medians and p90 over frames x repeats, the first frame of each run
 (the runtime's export or cache load; with ``--precision int8`` the first 8, which calibrate the int8
 parts) discarded as warm-up.
@@ -100,7 +100,7 @@ def bench_backends(choice: str, precision: str = "fp32") -> list[str]:
 
 
 class DenseTimer:
-    """Seconds in a detector's dense parts (extractor, codec compress / restore) since the last :meth:`take`.
+    """Seconds in a detector's dense parts (extractor, the message's codec calls) since the last :meth:`take`.
 
     Wraps whatever callable is installed on the instance (eager torch's method or the runtime's hook), so
     the detector runs the same path; ``head`` is left alone (``coff.v2v.share.cell_scores`` looks at it)
@@ -111,8 +111,8 @@ class DenseTimer:
         self.seconds: dict[str, float] = {}
         self._wrap(detector.backbone, "forward", "extractor")
         if detector.codec is not None:
-            self._wrap(detector.codec, "compress", "compress")
-            self._wrap(detector.codec, "restore", "restore")
+            self._wrap(detector.codec, "compress_map", "compress")  # the message's codec calls (kept cells only)
+            self._wrap(detector.codec, "restore_map", "restore")
 
     def _wrap(self, owner, name: str, part: str) -> None:
         inner = getattr(owner, name)

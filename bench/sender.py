@@ -17,13 +17,14 @@ times ``encode_us`` plus the signature:
     encode      ``_encode``: voxelise, pillar net, extractor (the shared map)
     selection   the cells near the sender's own detections (``coff.v2v.share.compose``: one head pass,
                 threshold, dilation, mask), = compose minus its codec call
-    codec       the wire codec's ``compress`` (weights with ``wire_channels``; 0 without)
+    codec       the wire codec's ``compress_map`` of the kept cells (weights with ``wire_channels``; 0 without)
     serialise   ``encode_message`` without its signature: sparse8 quantisation, zstd, header
     sign        the ECDSA P-256 signature (``private_key.sign``, timed through a proxy key)
     total       capture (points in hand) to the signed bytes: what a sender needs per 100 ms frame
 
-``dense parts`` = extractor + codec + selection (the parts a runtime runs, the selection's mask and
-dilation included).  ``--backend`` as in bench/receiver.py: one backend, or ``compare`` = eager torch
+``dense parts`` = extractor + codec + selection (the network's parts; a runtime runs the extractor and
+the selection's head, the codec of the kept cells stays in torch; the selection's mask and dilation
+included).  ``--backend`` as in bench/receiver.py: one backend, or ``compare`` = eager torch
 and the fastest installed runtime interleaved message by message (the order alternates), with a table
 of ``torch median / backend median``.  The first message of each backend (the runtime's export or
 cache load) is discarded.  ``--grid 360`` widens weights trained on the front grid to the 360-degree

@@ -12,6 +12,8 @@ starts from PCA of real maps (:meth:`ChannelCodec.fit_pca`), the best linear cod
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -20,6 +22,12 @@ from torch import Tensor, nn
 def occupied_cells(fmap: Tensor) -> Tensor:
     """(B, C, H, W) -> (B, 1, H, W) float {0, 1}: cells with any non-zero channel."""
     return (fmap != 0).any(dim=1, keepdim=True).to(fmap.dtype)
+
+
+def _occupied_columns(grid: Tensor) -> Tensor:
+    """(K, H, W) -> (H * W,) bool: cells with any non-zero channel (max and min: a scan of ``!= 0`` costs 15x)."""
+    flat = grid.reshape(len(grid), -1)
+    return (flat.amax(dim=0) > 0) | (flat.amin(dim=0) < 0)
 
 
 class ChannelCodec(nn.Module):
@@ -41,10 +49,36 @@ class ChannelCodec(nn.Module):
         """(B, c, H, W) code -> (B, C, H, W) map >= 0, zero where no code arrived."""
         return F.relu(self.decoder(code)) * occupied_cells(code)
 
+    def compress_cells(self, cells: Tensor) -> Tensor:
+        """(N, C) features of N cells -> (N, c): :meth:`compress` cell by cell (an all-zero cell stays zero)."""
+        weight = self.encoder.weight[:, :, 0, 0]  # (c, C)
+        return (cells @ weight.T + self.encoder.bias) * (cells != 0).any(dim=1, keepdim=True)
+
     def restore_cells(self, code: Tensor) -> Tensor:
-        """(N, c) codes of N cells -> (N, C): :meth:`restore` for the cells a sparse message carries."""
+        """(N, c) codes of N cells -> (N, C): :meth:`restore` cell by cell (an all-zero code stays zero)."""
         weight = self.decoder.weight[:, :, 0, 0]  # (C, c)
-        return F.relu(code @ weight.T + self.decoder.bias)
+        return F.relu(code @ weight.T + self.decoder.bias) * (code != 0).any(dim=1, keepdim=True)
+
+    def compress_map(self, fmap: Tensor, keep: Tensor | None = None) -> Tensor:
+        """One (C, H, W) map -> its (c, H, W) code in the ``keep`` cells ((H, W) bool; None: all), zero elsewhere.
+
+        ``compress(fmap[None])[0] * keep``, but only the occupied kept cells are computed: a sender sends
+        a few percent of its cells, and the dense 1x1 convolution cost more than the rest of the message.
+        """
+        cells = _occupied_columns(fmap)
+        if keep is not None:
+            cells &= keep.reshape(-1)
+        index = cells.nonzero()[:, 0]
+        code = fmap.new_zeros(self.wire_channels, cells.numel())
+        code.index_copy_(1, index, self.compress_cells(fmap.reshape(len(fmap), -1).index_select(1, index).T).T)
+        return code.view(self.wire_channels, *fmap.shape[1:])
+
+    def restore_map(self, code: Tensor) -> Tensor:
+        """One (c, H, W) code -> the (C, H, W) map: ``restore(code[None])[0]``, computed only where a code arrived."""
+        index = _occupied_columns(code).nonzero()[:, 0]
+        fmap = code.new_zeros(self.channels, math.prod(code.shape[1:]))
+        fmap.index_copy_(1, index, self.restore_cells(code.reshape(len(code), -1).index_select(1, index).T).T)
+        return fmap.view(self.channels, *code.shape[1:])
 
     def forward(self, fmap: Tensor) -> Tensor:
         """The map a receiver gets back (training and in-memory evaluation; no quantisation)."""

@@ -7,7 +7,9 @@ Fusion happens between :meth:`CooperativeDetector.encode_batch` and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -110,8 +112,15 @@ class CooperativeDetector(nn.Module):
     @property
     def model_id(self) -> str:
         """Stable hash of the model config + weights version string."""
-        text = yaml.safe_dump(self.cfg.to_dict(), sort_keys=True) + self.weights_version
-        return f"{self.cfg.name}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+        return _model_id(json.dumps(self.cfg.to_dict(), sort_keys=True), self.weights_version)
+
+
+@functools.lru_cache(maxsize=64)
+def _model_id(config_json: str, weights_version: str) -> str:
+    # Every message names its model: the YAML text the hash is defined on took 2 ms to emit, so it is
+    # made once per config (a config changed in place gives another JSON key).
+    text = yaml.safe_dump(json.loads(config_json), sort_keys=True) + weights_version
+    return f"{json.loads(config_json)['name']}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
 
 
 def weights_hash(path: str | Path) -> str:

@@ -123,9 +123,11 @@ def _parts(detector) -> dict[str, Part]:
     head_modules = tuple(m for m in (detector.rpn, detector.anchor_head) if m is not None)
     backbone = detector.backbone
     parts = {
-        "extractor": Part("extractor", (backbone,), lambda p, o: type(backbone).forward(backbone, p, o),
-                          (((detector.encoder.out_channels, ny, nx), torch.float32), ((ny, nx), torch.bool)),
-                          ("pseudo_image", "occupied"), ("map",)),
+        # The pseudo-image enters in the pillar scatter's own layout, (B, ny, nx, C): no copy to NCHW.
+        "extractor": Part("extractor", (backbone,),
+                          lambda p, o: type(backbone).forward(backbone, p.permute(0, 3, 1, 2), o),
+                          (((ny, nx, detector.encoder.out_channels), torch.float32), ((ny, nx), torch.bool)),
+                          ("pseudo_image_nhwc", "occupied"), ("map",)),
         "head": Part("head", head_modules, _head_maps(det_cls, detector),
                      (((C, H, W), torch.float32),), ("fused",), ("cls", "reg", "dir")),
     }
@@ -545,7 +547,7 @@ class _Hooks:
 
     def extractor(self, pseudo_image: Tensor, occupied: Tensor) -> Tensor:
         backbone = self.accelerator.detector.backbone
-        out = self.accelerator.run("extractor", pseudo_image, occupied)
+        out = self.accelerator.run("extractor", pseudo_image.permute(0, 2, 3, 1), occupied)
         return type(backbone).forward(backbone, pseudo_image, occupied) if out is None else out[0]
 
     def compress(self, fmap: Tensor) -> Tensor:

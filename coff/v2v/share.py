@@ -168,13 +168,16 @@ def requested_cells(receiver_map: Tensor, T_receiver_to_sender: np.ndarray, grid
 @torch.no_grad()
 def compose(detector, fmap: Tensor, cfg: MessageConfig, request: Tensor | None = None) -> np.ndarray:
     """The sender's (C, H, W) map -> the (c, H, W) payload it sends: selected cells, through its codec."""
-    payload = fmap if detector.codec is None else detector.codec.compress(fmap[None])[0]
+    keep = None
     if cfg.select_score is not None:
         scores = cell_scores(detector, fmap)  # one head pass, whatever the rule
         keep = dilated(scores >= cfg.select_score, cfg.select_margin)
         if cfg.request is not None and request is not None:
             keep = keep | (dilated(scores >= cfg.request, cfg.select_margin) & request.to(keep.device))
-        payload = payload * keep.to(payload.dtype)
+    if detector.codec is not None:
+        payload = detector.codec.compress_map(fmap, keep)
+    else:
+        payload = fmap if keep is None else fmap * keep.to(fmap.dtype)
     return payload.detach().cpu().numpy()
 
 
@@ -184,7 +187,7 @@ def restore(detector, header: MessageHeader, payload: np.ndarray) -> np.ndarray:
     if not header.codec:
         return payload
     code = torch.from_numpy(np.ascontiguousarray(payload)).to(detector.device)
-    return detector.codec.restore(code[None])[0].cpu().numpy()
+    return detector.codec.restore_map(code).cpu().numpy()
 
 
 def round_trip(detector, fmap: Tensor, cfg: MessageConfig, request: Tensor | None = None, **header) -> tuple[Tensor, int]:

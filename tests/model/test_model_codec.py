@@ -59,6 +59,27 @@ def test_code_is_zero_off_the_map_and_restore_cells_equals_restore():
     assert torch.allclose(sparse.reshape(2, 8, 8, 16).permute(0, 3, 1, 2), dense, atol=1e-6)
 
 
+def test_one_map_cell_paths_equal_the_dense_convolutions():
+    """compress_map / restore_map (the message's path) against compress / restore, channels-last input,
+    kept cells without features and a code that is zero in every channel included."""
+    maps = _maps_in_subspace(4)
+    codec = ChannelCodec(16, 4)
+    codec.fit_pca(maps)
+    fmap = maps[:1].contiguous(memory_format=torch.channels_last)[0]  # (16, 8, 8), a strided view
+    keep = torch.zeros(8, 8, dtype=torch.bool)
+    keep[1:6, 2:7] = True  # rows 1-2 of it are background: their code must stay zero
+    with torch.no_grad():
+        dense_code = codec.compress(fmap[None])[0]
+        assert torch.allclose(codec.compress_map(fmap, keep), dense_code * keep, atol=1e-4)  # inputs near 40: float32 sums
+        assert torch.allclose(codec.compress_map(fmap), dense_code, atol=1e-4)
+        code = dense_code * keep
+        code[:, 4, 4] = 0  # an occupied cell whose code did not arrive
+        restored = codec.restore_map(code)
+        assert torch.allclose(restored, codec.restore(code[None])[0], atol=1e-4)
+    assert (restored[:, 4, 4] == 0).all() and (restored[:, ~keep] == 0).all()
+    assert (codec.compress_map(fmap, keep)[:, :3] == 0).all()
+
+
 def test_bad_wire_channels_are_refused():
     with pytest.raises(ValueError, match="wire_channels"):
         ModelConfig(wire_channels=0)

@@ -153,6 +153,21 @@ def test_save_load_round_trip_and_model_id(tmp_path):
         load_detector(tmp_path / "missing")
 
 
+def test_model_id_is_the_hash_of_the_config_yaml_and_follows_a_config_changed_in_place():
+    import dataclasses
+    import hashlib
+
+    import yaml
+
+    det = _det()
+    text = yaml.safe_dump(det.cfg.to_dict(), sort_keys=True) + det.weights_version  # the id's definition
+    assert det.model_id == f"{det.cfg.name}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+    before = det.model_id
+    det.cfg = dataclasses.replace(det.cfg, grid=BEVGrid(x_range=(-20.0, 20.0)))  # as --grid 360 widens a config
+    assert det.model_id != before
+    assert load_detector("fcooper").model_id == "pillars-62ada8880afe"  # the shipped weights' id, in every message
+
+
 def test_config_yaml_round_trip_and_unknown_key(tmp_path):
     cfg = tiny_model_config(anchor_rotations=(0.0, math.pi / 2))
     cfg.to_yaml(tmp_path / "m.yaml")
