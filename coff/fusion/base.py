@@ -48,15 +48,6 @@ class FeatureFusion(Protocol):
         return self.fuse_with_info(receiver, senders, masks)[0]
 
 
-def occupied_cells(features: Tensor) -> Tensor:
-    """(N,) bool: the cells of a (C, N) map with any non-zero channel.
-
-    Two column reductions, about 10x faster on a CPU than ``(features != 0).any(0)``, which makes a
-    (C, N) bool tensor first.  -0.0 counts as empty, as for ``!= 0``.
-    """
-    return (features.amax(dim=0) > 0) | (features.amin(dim=0) < 0)
-
-
 def check_fusion_inputs(receiver: Tensor, senders: Sequence[Tensor], masks: Sequence[Tensor]) -> None:
     """Raise ValueError unless shapes agree: receiver (C,H,W), each sender (C,H,W), each mask (H,W)."""
     if receiver.dim() != 3:

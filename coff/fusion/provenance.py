@@ -18,7 +18,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from coff.fusion.base import FeatureFusion, FusionInfo, fuse_stacked, occupied_cells
+from coff.fusion.base import FeatureFusion, FusionInfo, fuse_stacked
+from coff.model.codec import occupied_columns
 from coff.model.provenance import MAX_SENDERS_SCALE, ProvenanceAdapter
 
 
@@ -35,7 +36,7 @@ def provenance_fuse(adapter: ProvenanceAdapter, receiver: Tensor, senders: Tenso
     # F-Cooper's map from the senders' max, not a second pass over every sender (maps are >= 0)
     maxed = torch.where(covered[None], torch.maximum(receiver, theirs), receiver)
     own_flat, theirs_flat = receiver.reshape(channels, -1), theirs.reshape(channels, -1)
-    own_occupied, their_occupied = occupied_cells(own_flat), occupied_cells(theirs_flat)
+    own_occupied, their_occupied = occupied_columns(own_flat), occupied_columns(theirs_flat)
     covering = masks.reshape(masks.shape[0], -1).sum(dim=0)  # (H*W,) senders covering each cell
     cells = ((covering > 0) & (own_occupied | their_occupied)).nonzero().squeeze(1)  # (N,)
     if cells.numel() == 0:

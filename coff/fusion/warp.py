@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from coff.fusion.base import occupied_cells
+from coff.model.codec import occupied_columns
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import yaw_of
 
@@ -236,7 +236,7 @@ def sparse_bilinear(sender_maps: Tensor, sample: Tensor, mask: Tensor, padded_hw
     taps = _bilinear_taps(sample.to(sender_maps.dtype), padded_hw)  # in the maps' precision, as grid_sample
     for b in range(B):
         src = sender_maps[b].reshape(C, H * W)
-        occupied = torch.nonzero(occupied_cells(src)).squeeze(1)
+        occupied = torch.nonzero(occupied_columns(src)).squeeze(1)
         table = torch.cat([src.new_zeros(1, C), src.index_select(1, occupied).t()])  # row 0: the zero cell
         row_of = torch.zeros(H * W, dtype=torch.long, device=src.device)
         row_of[occupied] = torch.arange(1, len(occupied) + 1, device=src.device)

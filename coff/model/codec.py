@@ -24,10 +24,13 @@ def occupied_cells(fmap: Tensor) -> Tensor:
     return (fmap != 0).any(dim=1, keepdim=True).to(fmap.dtype)
 
 
-def _occupied_columns(grid: Tensor) -> Tensor:
-    """(K, H, W) -> (H * W,) bool: cells with any non-zero channel (max and min: a scan of ``!= 0`` costs 15x)."""
-    flat = grid.reshape(len(grid), -1)
-    return (flat.amax(dim=0) > 0) | (flat.amin(dim=0) < 0)
+def occupied_columns(features: Tensor) -> Tensor:
+    """(N,) bool: the cells of a (C, N) map with any non-zero channel.
+
+    Two column reductions, about 10x faster on a CPU than ``(features != 0).any(0)``, which makes a
+    (C, N) bool tensor first.  -0.0 counts as empty, as for ``!= 0``.
+    """
+    return (features.amax(dim=0) > 0) | (features.amin(dim=0) < 0)
 
 
 class ChannelCodec(nn.Module):
@@ -65,7 +68,7 @@ class ChannelCodec(nn.Module):
         ``compress(fmap[None])[0] * keep``, but only the occupied kept cells are computed: a sender sends
         a few percent of its cells, and the dense 1x1 convolution cost more than the rest of the message.
         """
-        cells = _occupied_columns(fmap)
+        cells = occupied_columns(fmap.reshape(len(fmap), -1))
         if keep is not None:
             cells &= keep.reshape(-1)
         index = cells.nonzero()[:, 0]
@@ -75,7 +78,7 @@ class ChannelCodec(nn.Module):
 
     def restore_map(self, code: Tensor) -> Tensor:
         """One (c, H, W) code -> the (C, H, W) map: ``restore(code[None])[0]``, computed only where a code arrived."""
-        index = _occupied_columns(code).nonzero()[:, 0]
+        index = occupied_columns(code.reshape(len(code), -1)).nonzero()[:, 0]
         fmap = code.new_zeros(self.channels, math.prod(code.shape[1:]))
         fmap.index_copy_(1, index, self.restore_cells(code.reshape(len(code), -1).index_select(1, index).T).T)
         return fmap.view(self.channels, *code.shape[1:])

@@ -178,11 +178,13 @@ class MessageChecker:
             raise Rejected(RejectReason.IMPLAUSIBLE_POSE, f"sender {h.sender} tilted roll={roll} pitch={pitch}")
 
     def _check_values(self, h: MessageHeader, features: np.ndarray) -> None:
-        if not np.isfinite(features).all():
+        # min and max carry a NaN through and show an inf: two passes over the map, not four and a copy
+        low, high = float(features.min(initial=0.0)), float(features.max(initial=0.0))
+        if not (np.isfinite(low) and np.isfinite(high)):
             raise Rejected(RejectReason.NON_FINITE, f"sender {h.sender} map has NaN/inf")
-        if self.cfg.nonnegative and features.min(initial=0.0) < 0:
+        if self.cfg.nonnegative and low < 0:
             raise Rejected(RejectReason.OUT_OF_BOUNDS, f"sender {h.sender} map has negative values")
         bound = self.cfg.value_bound
-        peak = float(np.abs(features).max(initial=0.0))
+        peak = max(-low, high)
         if bound is not None and peak > bound:
             raise Rejected(RejectReason.OUT_OF_BOUNDS, f"sender {h.sender} max |value| {peak:.3g} > bound {bound:.3g}")

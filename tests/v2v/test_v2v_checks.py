@@ -91,6 +91,23 @@ def test_each_bad_message_rejected_with_its_reason_counted(keys, caplog):
     assert sum(1 for r in caplog.records if r.name == "coff.v2v.checks" and "rejected" in r.message) == len(cases)
 
 
+@pytest.mark.parametrize("value, reason", [(np.nan, RejectReason.NON_FINITE), (np.inf, RejectReason.NON_FINITE),
+                                           (-np.inf, RejectReason.NON_FINITE), (-60.0, RejectReason.OUT_OF_BOUNDS)])
+def test_restored_map_checked_after_the_codec(keys, value, reason):
+    """A finite code whose restored map is bad (a codec's overflow): refused on the map that would be fused;
+    the one bad cell is among zeros, and -60 is past the bound only in magnitude."""
+    def restore(header, payload):
+        fmap = np.zeros(SHAPE, np.float32)
+        fmap[7, 40, 30] = value
+        return fmap
+
+    spec = ReceiverSpec(grid=BEVGrid(), model_id="pillars-x", shape=SHAPE, restore=restore)
+    check = MessageChecker(keys[1], spec, CheckConfig(value_bound=50.0, nonnegative=False))
+    with pytest.raises(Rejected) as err:
+        check.check(make(keys), NOW, RECEIVER_POSE)
+    assert err.value.reason is reason
+
+
 def test_oversize_counted(keys):
     check = checker(keys, max_message_bytes=10_000)
     assert check.accept(make(keys), NOW, RECEIVER_POSE) is None
