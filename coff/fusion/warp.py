@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit
 from torch import Tensor
 
 from coff.model.codec import occupied_columns
@@ -204,13 +205,15 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
 
 def _sparse_path(sender_maps: Tensor) -> bool:
     """Inference on the CPU: no gradient to keep, so only the cells that can be non-zero are computed."""
-    return sender_maps.device.type == "cpu" and not (sender_maps.requires_grad and torch.is_grad_enabled())
+    return sender_maps.device.type == "cpu" and sender_maps.dtype in (torch.float32, torch.float64) \
+        and not (sender_maps.requires_grad and torch.is_grad_enabled())
 
 
-def _bilinear_taps(sample: Tensor, padded_hw: tuple[int, int]):
-    """The four (col, row, weight) taps of every receiver cell, each (B, H, W) float32, as grid_sample takes them.
+def _bilinear_taps(sample: Tensor, padded_hw: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+    """Every receiver cell's top-left tap (col, row; each (B, H, W) float) and the (B, 4, H, W) weights
+    of its taps (x0, y0), (x1, y0), (x0, y1), (x1, y1), as grid_sample takes them.
 
-    The same float32 formula as ``grid_sample(align_corners=False)`` (unnormalise, floor, the products
+    The same float formula as ``grid_sample(align_corners=False)`` (unnormalise, floor, the products
     of the distances); grid_sample fuses multiply-adds, so the blends agree to float rounding (~2e-7).
     """
     Hp, Wp = padded_hw
@@ -218,8 +221,32 @@ def _bilinear_taps(sample: Tensor, padded_hw: tuple[int, int]):
     iy = ((sample[..., 1] + 1) * Hp - 1) / 2
     x0, y0 = torch.floor(ix), torch.floor(iy)
     x1, y1 = x0 + 1, y0 + 1
-    return ((x0, y0, (x1 - ix) * (y1 - iy)), (x1, y0, (ix - x0) * (y1 - iy)),
-            (x0, y1, (x1 - ix) * (iy - y0)), (x1, y1, (ix - x0) * (iy - y0)))
+    weights = torch.stack([(x1 - ix) * (y1 - iy), (ix - x0) * (y1 - iy), (x1 - ix) * (iy - y0), (ix - x0) * (iy - y0)],
+                          dim=1)
+    return x0, y0, weights
+
+
+@njit(cache=True, nogil=True)
+def _table_row(row_of: np.ndarray, x: int, y: int, H: int, W: int) -> int:
+    """The table row of sender cell (x, y): 0 (the zero row) outside the map or where it is empty."""
+    return row_of[y * W + x] if 0 <= x < W and 0 <= y < H else 0
+
+
+@njit(cache=True, nogil=True)
+def _blend_occupied(table, row_of, inside, x0, y0, weights, H, W, out) -> None:
+    """out[:, cell] = the four taps' table rows blended, for each ``inside`` receiver cell that reads an
+    occupied sender cell; the others are left as they are (zero).  One pass, four adds per value."""
+    for cell in range(inside.shape[0]):
+        if not inside[cell]:
+            continue
+        x, y = int(x0[cell]), int(y0[cell])
+        r0, r1 = _table_row(row_of, x, y, H, W), _table_row(row_of, x + 1, y, H, W)
+        r2, r3 = _table_row(row_of, x, y + 1, H, W), _table_row(row_of, x + 1, y + 1, H, W)
+        if r0 + r1 + r2 + r3 == 0:
+            continue
+        w0, w1, w2, w3 = weights[0, cell], weights[1, cell], weights[2, cell], weights[3, cell]
+        for c in range(table.shape[1]):  # the sum in grid_sample's tap order
+            out[c, cell] = table[r0, c] * w0 + table[r1, c] * w1 + table[r2, c] * w2 + table[r3, c] * w3
 
 
 def sparse_bilinear(sender_maps: Tensor, sample: Tensor, mask: Tensor, padded_hw: tuple[int, int]) -> Tensor:
@@ -227,34 +254,22 @@ def sparse_bilinear(sender_maps: Tensor, sample: Tensor, mask: Tensor, padded_hw
 
     A sender's map is sparse (the message carries about a tenth of the cells, the rest are exactly 0),
     so most receiver cells blend four zeros.  The occupied sender cells are gathered once into a
-    (cells, C) table, each receiver cell that reads one blends its four table rows, and every other
-    cell stays 0: the result equals grid_sample's (to float rounding) with the same zero cells, in
-    about 60 % of its time on the 360° grid.  No autograd (:func:`_sparse_path`).
+    (cells, C) table, each receiver cell that reads one blends its four table rows in one compiled
+    pass (numba; the torch ops it replaced cost ~3 ms a sender in per-op overhead), and every other
+    cell stays 0: the result equals grid_sample's (to float rounding) with the same zero cells.  No
+    autograd (:func:`_sparse_path`).
     """
     B, C, H, W = sender_maps.shape
     out = sender_maps.new_zeros(B, C, H * W)
-    taps = _bilinear_taps(sample.to(sender_maps.dtype), padded_hw)  # in the maps' precision, as grid_sample
+    x0, y0, weights = _bilinear_taps(sample.to(sender_maps.dtype), padded_hw)  # in the maps' precision
     for b in range(B):
         src = sender_maps[b].reshape(C, H * W)
         occupied = torch.nonzero(occupied_columns(src)).squeeze(1)
         table = torch.cat([src.new_zeros(1, C), src.index_select(1, occupied).t()])  # row 0: the zero cell
-        row_of = torch.zeros(H * W, dtype=torch.long, device=src.device)
-        row_of[occupied] = torch.arange(1, len(occupied) + 1, device=src.device)
-        inside = mask[b].reshape(-1)
-        rows, weights = [], []
-        for x, y, w in taps:
-            x, y = x[b].reshape(-1), y[b].reshape(-1)
-            valid = inside & (x >= 0) & (x < W) & (y >= 0) & (y < H)  # a tap in the padding reads 0
-            cell = torch.where(valid, y * W + x, 0).long()
-            rows.append(torch.where(valid, row_of[cell], 0))
-            weights.append(w[b].reshape(-1))
-        cells = torch.nonzero((rows[0] + rows[1] + rows[2] + rows[3]) > 0).squeeze(1)
-        blend = None
-        for r, w in zip(rows, weights):
-            term = table.index_select(0, r[cells]) * w[cells, None]
-            blend = term if blend is None else blend + term
-        if blend is not None:
-            out[b].index_copy_(1, cells, blend.t())
+        row_of = torch.zeros(H * W, dtype=torch.int64)
+        row_of[occupied] = torch.arange(1, len(occupied) + 1)
+        _blend_occupied(table.numpy(), row_of.numpy(), mask[b].reshape(-1).numpy(), x0[b].reshape(-1).numpy(),
+                        y0[b].reshape(-1).numpy(), weights[b].reshape(4, -1).numpy(), H, W, out[b].numpy())
     return out.view(B, C, H, W)
 
 
