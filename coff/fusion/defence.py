@@ -55,6 +55,7 @@ from coff.data.types import Detections
 from coff.geometry.boxes import check_boxes
 from coff.geometry.grid import BEVGrid
 from coff.geometry.transforms import fit_rigid_2d
+from coff.model.codec import occupied_columns
 
 RULES = ("traverse", "carve")
 N_BINS = 1024  # azimuth bins of a RayIndex (0.35 deg each)
@@ -481,5 +482,5 @@ def dense_share(sender_map: torch.Tensor, mask: torch.Tensor) -> float:
     covered = mask.bool()
     if not bool(covered.any()):
         return 0.0
-    occupied = sender_map.detach().abs().amax(dim=0) > 0
+    occupied = occupied_columns(sender_map.detach().reshape(len(sender_map), -1)).view(covered.shape)
     return float((occupied & covered).sum()) / float(covered.sum())

@@ -114,14 +114,16 @@ def fuse_maps(receiver_map: Tensor, sender_maps: Sequence[Tensor], T_s2r: Sequen
         raise ValueError(f"{len(sender_maps)} sender maps but {len(T_s2r)} transforms")
     if method == "ego" or not sender_maps:
         return strategy.fuse_with_info(receiver_map, [], [])
-    warped, masks = receiver_grid_views(torch.stack(list(sender_maps)), T_s2r, grid, cfg)
+    warped, masks = receiver_grid_views(list(sender_maps), T_s2r, grid, cfg)
     return strategy.fuse_with_info(receiver_map, list(warped), list(masks))
 
 
-def receiver_grid_views(sender_maps: Tensor, T_s2r: Sequence[np.ndarray], grid: BEVGrid,
+def receiver_grid_views(sender_maps: Tensor | Sequence[Tensor], T_s2r: Sequence[np.ndarray], grid: BEVGrid,
                         cfg: FusionConfig) -> tuple[Tensor, Tensor]:
-    """(K, C, H, W) sender maps -> (maps in the receiver grid, zero outside the overlap; (K, H, W) masks)."""
+    """(K, C, H, W) sender maps, or K (C, H, W) maps -> (maps in the receiver grid, zero outside the
+    overlap; (K, H, W) masks)."""
     if cfg.align == "points":
+        sender_maps = sender_maps if isinstance(sender_maps, Tensor) else torch.stack(list(sender_maps))
         masks = torch.from_numpy(coverage_masks(T_s2r, grid)).to(sender_maps.device)  # (K, H, W)
         return sender_maps * masks[:, None].to(sender_maps.dtype), masks
     return warp_batch(sender_maps, T_s2r, grid, cfg.resample)

@@ -169,9 +169,9 @@ def _padded(sender_maps: Tensor, Hp: int, Wp: int) -> Tensor:
     return padded
 
 
-def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVGrid,
+def warp_batch(sender_maps: Tensor | Sequence[Tensor], transforms: Sequence[np.ndarray], grid: BEVGrid,
                mode: str = "bilinear") -> tuple[Tensor, Tensor]:
-    """Warp B sender maps (B, C, H, W) with their B sender->receiver transforms.
+    """Warp B sender maps (B, C, H, W), or a list of B (C, H, W) maps, with their B sender->receiver transforms.
 
     ``mode`` "bilinear" blends the four nearest sender cells; "nearest" copies one, so a sparse
     map's non-zero values are moved, never smeared over empty neighbours; "splat" pushes every
@@ -181,9 +181,15 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
     Returns the warped maps (B, C, H, W), zero outside each overlap, and the overlap masks
     (B, H, W) bool, both on the maps' device.  Differentiable with respect to the maps.
     """
-    if sender_maps.dim() != 4:
+    if not isinstance(sender_maps, Tensor):  # B (C, H, W) maps
+        maps = list(sender_maps)
+        if not (mode == "bilinear" and maps and all(m.dim() == 3 and _sparse_path(m) for m in maps)
+                and len({(m.shape, m.dtype) for m in maps}) == 1):
+            return warp_batch(torch.stack(maps), transforms, grid, mode)
+        sender_maps = maps  # the sparse blend reads each map where it is: no (B, C, H, W) copy
+    elif sender_maps.dim() != 4:
         raise ValueError(f"sender_maps must be (B, C, H, W), got {tuple(sender_maps.shape)}")
-    B, C, H, W = sender_maps.shape
+    B, (C, H, W) = len(sender_maps), sender_maps[0].shape
     if (H, W) != grid.map_shape:
         raise ValueError(f"sender map is {H}x{W} but the grid's map is {grid.map_shape}")
     if len(transforms) != B:
@@ -191,8 +197,8 @@ def warp_batch(sender_maps: Tensor, transforms: Sequence[np.ndarray], grid: BEVG
     if mode == "splat":
         return splat_batch(sender_maps, transforms, grid)
     Hp, Wp = _next_pow2(H), _next_pow2(W)
-    sample, mask = _sampling_grid(transforms, grid, (Hp, Wp), sender_maps.device)
-    if mode == "bilinear" and _sparse_path(sender_maps):
+    sample, mask = _sampling_grid(transforms, grid, (Hp, Wp), sender_maps[0].device)
+    if mode == "bilinear" and (isinstance(sender_maps, list) or _sparse_path(sender_maps)):
         return sparse_bilinear(sender_maps, sample, mask, (Hp, Wp)), mask
     padded = _padded(sender_maps, Hp, Wp)  # (B, C, Hp, Wp), zeros beyond the range
     warped = F.grid_sample(padded, sample.to(sender_maps.dtype), mode=mode,
@@ -249,7 +255,8 @@ def _blend_occupied(table, row_of, inside, x0, y0, weights, H, W, out) -> None:
             out[c, cell] = table[r0, c] * w0 + table[r1, c] * w1 + table[r2, c] * w2 + table[r3, c] * w3
 
 
-def sparse_bilinear(sender_maps: Tensor, sample: Tensor, mask: Tensor, padded_hw: tuple[int, int]) -> Tensor:
+def sparse_bilinear(sender_maps: Tensor | Sequence[Tensor], sample: Tensor, mask: Tensor,
+                    padded_hw: tuple[int, int]) -> Tensor:
     """The bilinear warp of :func:`warp_batch`, computed only where a tap reads an occupied sender cell.
 
     A sender's map is sparse (the message carries about a tenth of the cells, the rest are exactly 0),
@@ -259,9 +266,9 @@ def sparse_bilinear(sender_maps: Tensor, sample: Tensor, mask: Tensor, padded_hw
     cell stays 0: the result equals grid_sample's (to float rounding) with the same zero cells.  No
     autograd (:func:`_sparse_path`).
     """
-    B, C, H, W = sender_maps.shape
-    out = sender_maps.new_zeros(B, C, H * W)
-    x0, y0, weights = _bilinear_taps(sample.to(sender_maps.dtype), padded_hw)  # in the maps' precision
+    B, (C, H, W) = len(sender_maps), sender_maps[0].shape  # (B, C, H, W), or B (C, H, W) maps
+    out = sender_maps[0].new_zeros(B, C, H * W)
+    x0, y0, weights = _bilinear_taps(sample.to(out.dtype), padded_hw)  # in the maps' precision
     for b in range(B):
         src = sender_maps[b].reshape(C, H * W)
         occupied = torch.nonzero(occupied_columns(src)).squeeze(1)

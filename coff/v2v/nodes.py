@@ -343,7 +343,7 @@ def _fuse_detect(cfg: ReceiverConfig, detector, own_map: torch.Tensor, accepted:
     t0 = time.perf_counter()
     warped, masks = own_map.new_zeros((0, *own_map.shape)), torch.zeros((0, *grid.map_shape), dtype=torch.bool)
     if cfg.fusion != "ego" and accepted:
-        maps = torch.from_numpy(np.stack([a.features for a in accepted])).to(own_map.device)  # (K, C, H, W)
+        maps = [torch.from_numpy(a.features).to(own_map.device) for a in accepted]  # K (C, H, W), not copied
         warped, masks = receiver_grid_views(maps, T_s2r, grid, cfg.fusion_cfg)  # one warp call for all senders
         if cfg.defence.enabled:
             keep = [k for k in range(len(accepted)) if dense_share(warped[k], masks[k]) <= MAX_DENSE_SHARE]

@@ -188,3 +188,20 @@ def test_inference_warp_blends_only_occupied_cells_and_matches_grid_sample(fill)
     assert warp_equal(warped, expected) and torch.equal(mask, expected_mask)
     assert bitwise_equal(warped[1:3], expected[1:3])  # whole-cell shift, quarter turn: exact copies
     assert float(warped.abs().sum()) > 0 and float(warped[3].abs().sum()) == 0  # no overlap: all zero
+
+
+def test_a_list_of_maps_warps_as_their_stack():
+    """B (C, H, W) maps (the receiver node's decoded messages, read in place) give what their stack
+    gives, in inference and with autograd, in every mode."""
+    T = [motion(-0.7, 3.3, 1.2), motion(0.4, -2.0, 0.5)]
+    maps = sparse_maps(2, 4, SMALL, seed=8)
+    for mode in ("bilinear", "nearest", "splat"):
+        with torch.no_grad():
+            stacked, stacked_mask = warp_batch(maps, T, SMALL, mode)
+            listed, listed_mask = warp_batch(list(maps), T, SMALL, mode)
+        assert torch.equal(listed, stacked) and torch.equal(listed_mask, stacked_mask), mode
+    leaves = [m.clone().requires_grad_(True) for m in maps]
+    graded, _ = warp_batch(leaves, T, SMALL)
+    graded.sum().backward()
+    expected, _ = _reference_warp_batch(maps, T, SMALL)
+    assert bitwise_equal(graded.detach(), expected) and all(leaf.grad.abs().sum() > 0 for leaf in leaves)
