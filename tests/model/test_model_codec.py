@@ -70,7 +70,8 @@ def test_one_map_cell_paths_equal_the_dense_convolutions():
     keep[1:6, 2:7] = True  # rows 1-2 of it are background: their code must stay zero
     with torch.no_grad():
         dense_code = codec.compress(fmap[None])[0]
-        assert torch.allclose(codec.compress_map(fmap, keep), dense_code * keep, atol=1e-4)  # inputs near 40: float32 sums
+        # inputs near 40: float32 sums of 16 products agree to ~1e-5
+        assert torch.allclose(codec.compress_map(fmap, keep), dense_code * keep, atol=1e-4)
         assert torch.allclose(codec.compress_map(fmap), dense_code, atol=1e-4)
         code = dense_code * keep
         code[:, 4, 4] = 0  # an occupied cell whose code did not arrive
