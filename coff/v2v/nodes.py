@@ -169,6 +169,7 @@ def run_sender(cfg: SenderConfig) -> int:
                                   model=detector.model_id, encoding=cfg.encoding, compression=cfg.compression,
                                   codec=codec_name(detector), cells=message.cells, private_key=private_key, encode_us=int((time.perf_counter() - t0) * 1e6))
             publisher.put(data)
+            replay.read_ahead(stamp)  # the next cloud is read while this sender waits for its next frame
             log.info("published frame %s seq %d: %d bytes", stamp, seq, len(data))
             print(f"published {stamp} {len(data)}", flush=True)  # tests and scripts follow progress on stdout
             behind = time.monotonic() - (start + (seq + 1) * period)
@@ -273,6 +274,7 @@ def run_receiver(cfg: ReceiverConfig) -> int:
                 else:
                     stats = _receive_frame(cfg, detector, replay, clock, checker, inbox, index, stamp, own_map,
                                            capture_ns=pacer.capture_ns(index))
+                    replay.read_ahead(stamp)  # read while the pacer waits for the next capture
                 stats_file.write(json.dumps(stats) + "\n")
                 stats_file.flush()
         finally:

@@ -79,8 +79,14 @@ def open_dataset(data: str, split: str, scenario: str, cav: int,
 
 
 class Prefetched:
-    """A replay's frames read one ahead in a thread: reading a PCD and its YAML (~30 ms) is the replay's
-    cost, not a vehicle's, and must not make the vehicle fall behind its 10 Hz schedule."""
+    """A replay's frames read one ahead in a thread: reading a PCD and its YAML (~10-30 ms) is the
+    replay's cost, not a vehicle's, and must not make the vehicle fall behind its 10 Hz schedule.
+
+    The next frame is read only when the node says it is idle (:meth:`read_ahead`, after a frame's
+    work): the reader holds the GIL for most of its read, and a read beside the encode made the
+    encode's small torch ops wait for it (a receiver's own encode 14 -> 83 ms beside a reader that
+    never stopped; docs/benchmarks.md, "The V2V fleet on loopback (360°)").
+    """
 
     def __init__(self, dataset: OPV2VDataset, scenario: str, cav: int, stamps: list[str]):
         self.dataset, self.scenario, self.cav = dataset, scenario, cav
@@ -89,21 +95,23 @@ class Prefetched:
         self._ahead = {stamps[0]: self._pool.submit(dataset.agent, scenario, cav, stamps[0])} if stamps else {}
 
     def agent(self, scenario: str, cav: int, stamp: str) -> AgentObservation:
+        """Frame ``stamp``: read ahead already, or read now."""
         if (scenario, cav) != (self.scenario, self.cav) or stamp not in self._ahead:
             return self.dataset.agent(scenario, cav, stamp)
-        nxt = self._next.get(stamp)
-        if nxt is not None:
-            self._ahead[nxt] = self._pool.submit(self.dataset.agent, scenario, cav, nxt)
         return self._ahead.pop(stamp).result()
 
+    def read_ahead(self, stamp: str) -> None:
+        """Start reading the frame after ``stamp`` (the node is done with ``stamp`` and about to wait)."""
+        nxt = self._next.get(stamp)
+        if nxt is not None and nxt not in self._ahead:
+            self._ahead[nxt] = self._pool.submit(self.dataset.agent, self.scenario, self.cav, nxt)
+
     def skip(self, stamp: str) -> None:
-        """Leave ``stamp`` out without waiting for it, and keep reading one ahead."""
+        """Leave ``stamp`` out without waiting for it, and read the next one ahead."""
         ahead = self._ahead.pop(stamp, None)
         if ahead is not None:
             ahead.cancel()
-            nxt = self._next.get(stamp)
-            if nxt is not None:
-                self._ahead[nxt] = self._pool.submit(self.dataset.agent, self.scenario, self.cav, nxt)
+        self.read_ahead(stamp)
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)

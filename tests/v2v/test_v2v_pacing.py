@@ -66,7 +66,7 @@ def test_capture_times_on_the_wall_clock_follow_the_rate():
     assert [pacer.capture_ns(i) - 5 * 10**18 for i in range(3)] == [0, 100_000_000, 200_000_000]
 
 
-def test_a_skipped_frame_is_a_stats_row_the_inbox_is_told_and_the_replay_keeps_reading_ahead():
+def test_a_skipped_frame_is_a_stats_row_the_inbox_is_told_and_the_replay_reads_ahead_when_idle():
     reads, skipped = [], []
     dataset = SimpleNamespace(agent=lambda scenario, cav, stamp: reads.append(stamp) or f"cloud {stamp}")
     replay = Prefetched(dataset, "s", 1, ["a", "b", "c"])
@@ -77,5 +77,11 @@ def test_a_skipped_frame_is_a_stats_row_the_inbox_is_told_and_the_replay_keeps_r
     row = _skip_frame(replay, SimpleNamespace(skip=skipped.append), pacer, 0, "a")
     assert row == {"frame": "a", "index": 0, "skipped": True, "behind_ms": pytest.approx(250.0)} and skipped == ["a"]
     assert replay.agent("s", 1, "b") == "cloud b" and reads.count("b") == 1  # b was read ahead
-    assert replay._ahead["c"].result(timeout=10) == "cloud c"  # and c is being read ahead now
+    assert "c" not in replay._ahead  # nothing is read beside the frame's work (the reader holds the GIL)
+    replay.read_ahead("b")  # the node is done with b and waits for its next capture
+    assert replay._ahead["c"].result(timeout=10) == "cloud c"
+    replay.read_ahead("b")
+    assert replay.agent("s", 1, "c") == "cloud c" and reads.count("c") == 1  # read once, not twice
+    replay.read_ahead("c")  # the last frame: nothing after it
+    assert replay._ahead == {}
     replay.close()
