@@ -12,8 +12,6 @@ starts from PCA of real maps (:meth:`ChannelCodec.fit_pca`), the best linear cod
 """
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -53,14 +51,14 @@ class ChannelCodec(nn.Module):
         return F.relu(self.decoder(code)) * occupied_cells(code)
 
     def compress_cells(self, cells: Tensor) -> Tensor:
-        """(N, C) features of N cells -> (N, c): :meth:`compress` cell by cell (an all-zero cell stays zero)."""
+        """(N, C) features of N occupied cells -> (N, c): :meth:`compress` for those cells."""
         weight = self.encoder.weight[:, :, 0, 0]  # (c, C)
-        return (cells @ weight.T + self.encoder.bias) * (cells != 0).any(dim=1, keepdim=True)
+        return cells @ weight.T + self.encoder.bias
 
     def restore_cells(self, code: Tensor) -> Tensor:
-        """(N, c) codes of N cells -> (N, C): :meth:`restore` cell by cell (an all-zero code stays zero)."""
+        """(N, c) codes of N cells -> (N, C): :meth:`restore` for the cells a sparse message carries."""
         weight = self.decoder.weight[:, :, 0, 0]  # (C, c)
-        return F.relu(code @ weight.T + self.decoder.bias) * (code != 0).any(dim=1, keepdim=True)
+        return F.relu(code @ weight.T + self.decoder.bias)
 
     def compress_map(self, fmap: Tensor, keep: Tensor | None = None) -> Tensor:
         """One (C, H, W) map -> its (c, H, W) code in the ``keep`` cells ((H, W) bool; None: all), zero elsewhere.
@@ -68,19 +66,21 @@ class ChannelCodec(nn.Module):
         ``compress(fmap[None])[0] * keep``, but only the occupied kept cells are computed: a sender sends
         a few percent of its cells, and the dense 1x1 convolution cost more than the rest of the message.
         """
-        cells = occupied_columns(fmap.reshape(len(fmap), -1))
+        flat = fmap.reshape(len(fmap), -1)  # (C, H*W); a copy only for a strided map, so made once
+        cells = occupied_columns(flat)
         if keep is not None:
             cells &= keep.reshape(-1)
         index = cells.nonzero()[:, 0]
         code = fmap.new_zeros(self.wire_channels, cells.numel())
-        code.index_copy_(1, index, self.compress_cells(fmap.reshape(len(fmap), -1).index_select(1, index).T).T)
+        code.index_copy_(1, index, self.compress_cells(flat.index_select(1, index).T).T)
         return code.view(self.wire_channels, *fmap.shape[1:])
 
     def restore_map(self, code: Tensor) -> Tensor:
         """One (c, H, W) code -> the (C, H, W) map: ``restore(code[None])[0]``, computed only where a code arrived."""
-        index = occupied_columns(code.reshape(len(code), -1)).nonzero()[:, 0]
-        fmap = code.new_zeros(self.channels, math.prod(code.shape[1:]))
-        fmap.index_copy_(1, index, self.restore_cells(code.reshape(len(code), -1).index_select(1, index).T).T)
+        flat = code.reshape(len(code), -1)  # (c, H*W)
+        index = occupied_columns(flat).nonzero()[:, 0]
+        fmap = code.new_zeros(self.channels, flat.shape[1])
+        fmap.index_copy_(1, index, self.restore_cells(flat.index_select(1, index).T).T)
         return fmap.view(self.channels, *code.shape[1:])
 
     def forward(self, fmap: Tensor) -> Tensor:

@@ -119,8 +119,9 @@ class CooperativeDetector(nn.Module):
 def _model_id(config_json: str, weights_version: str) -> str:
     # Every message names its model: the YAML text the hash is defined on took 2 ms to emit, so it is
     # made once per config (a config changed in place gives another JSON key).
-    text = yaml.safe_dump(json.loads(config_json), sort_keys=True) + weights_version
-    return f"{json.loads(config_json)['name']}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+    config = json.loads(config_json)
+    text = yaml.safe_dump(config, sort_keys=True) + weights_version
+    return f"{config['name']}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
 
 
 def weights_hash(path: str | Path) -> str:

@@ -251,6 +251,7 @@ def run_receiver(cfg: ReceiverConfig) -> int:
     detector = load_detector(cfg.weights, cfg.device)
     calibrate_int8(detector, dataset, cfg.scenario, cfg.cav, stamps,
                    lambda own: detector.head(_as_if_fused(cfg, detector, own)[None]))
+    _load_compiled(cfg, detector, dataset.agent(cfg.scenario, cfg.cav, stamps[0]).points)
     (out / "predictions").mkdir(parents=True, exist_ok=True)
     own_key = data_key(cfg.scenario, cfg.cav, cfg.key_template)
     all_keys = data_key(cfg.scenario, "*", cfg.key_template)
@@ -288,6 +289,16 @@ def _reuse_ms(cfg: ReceiverConfig) -> float:
     """The inbox's reuse age: none for ego (it fuses nothing); never past the freshness window, so a
     held message reused is never refused as stale and no map older than the checks allow is fused."""
     return 0.0 if cfg.fusion == "ego" else min(cfg.reuse_ms, cfg.checks.window_ms)
+
+
+def _load_compiled(cfg: ReceiverConfig, detector, points: np.ndarray) -> None:
+    """Run the compiled warp and NMS once before the replay: their first call in a process loads them from
+    numba's cache (0.4 s; 1 s the first time on a machine), which would otherwise cost the first fused frame."""
+    with torch.inference_mode():
+        own = _encode(detector, points)
+        if cfg.fusion != "ego":
+            receiver_grid_views([own], [np.eye(4)], detector.cfg.grid, cfg.fusion_cfg)
+        decode_heads(detector, detector.head(own[None]), cfg.fusion_cfg, cfg.score_threshold)
 
 
 def _as_if_fused(cfg: ReceiverConfig, detector, own: torch.Tensor) -> torch.Tensor:
